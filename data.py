@@ -1,0 +1,445 @@
+"""Data: the sample schema every loader returns, the helpers they share, clips and collate.
+
+MapExpert (§Experiments) trains and evaluates on nuScenes and Argoverse 2; this project also has a
+toy world (toy_world.py). This file fixes the one sample schema all of them return (design.md,
+"One frame") and the generic helpers they share: clipping to the ROI, arc-length resampling (the
+20-point form of an element; batched for the evaluation), the BEV segmentation raster, the clip
+dataset and the collate with padding masks, and a figure of a frame. `python data.py --preview
+OUT.png` draws a toy-world frame with it (`--bench`, `--stats`: toy_world.py's helpers).
+
+Conventions (design.md): ego frame x forward, y left, z up (ground at z = 0), metres; poses are
+4x4 `a2b` matrices; cameras are OpenCV-style (x right, y down, z forward). Image coordinates:
+pixel (row i, col j) spans u in [j, j+1), v in [i, i+1), so its centre is (j + 0.5, i + 0.5) and
+`u / W * 2 - 1` is grid_sample's `align_corners=False` coordinate.
+
+Closed elements (ped crossings, islands, medians) store their ring explicitly closed:
+`points[0] == points[-1]`, as a shapely exterior does, so `resample_polyline` needs no flag and
+the 20-point form of a closed element also repeats its first point at the end (MapTR convention).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+import torch
+
+CLASSES = ("ped_crossing", "divider", "boundary")  # class ids 0, 1, 2
+CLASS_COLORS = ("tab:blue", "tab:red", "tab:green")
+NUM_POINTS = 20  # fixed-size form of an element: 20 points even in arc length
+
+
+# ----------------------------------------------------------------------------------------------
+# Sample schema (design.md, "Map elements" and "One frame")
+# ----------------------------------------------------------------------------------------------
+
+@dataclass
+class MapElement:
+    """One map element in some 2-D frame (ego metres once inside a Frame)."""
+    cls: int  # 0 ped_crossing, 1 divider, 2 boundary
+    points: np.ndarray  # (P, 2) float64, P >= 2; closed rings repeat their first point at the end
+    closed: bool  # True for rings (ped crossings, islands, medians)
+    instance_id: int  # same world element -> same id in every frame of a scene (pieces share it)
+
+
+@dataclass
+class Frame:
+    """One sample: the cameras at one instant and the map elements around the ego."""
+    images: torch.Tensor  # (N_cam, 3, H_img, W_img) float32 in [0, 1]
+    intrinsics: torch.Tensor  # (N_cam, 3, 3) float64, for the images as they are
+    cam2ego: torch.Tensor  # (N_cam, 4, 4) float64
+    ego2global: torch.Tensor  # (4, 4) float64
+    scene: str
+    frame: int  # index in the scene
+    timestamp: float  # seconds
+    elements: list[MapElement]  # inside the ROI, ego frame, clipped (pieces keep their id)
+    lidar: torch.Tensor | None = None  # (P, 3+) points in ego frame, when a loader has them
+
+
+def ego2img(intrinsics: torch.Tensor, cam2ego: torch.Tensor) -> torch.Tensor:
+    """ego -> image projection `K_pad @ inv(cam2ego)` (design.md), float64.
+
+    intrinsics (..., 3, 3), cam2ego (..., 4, 4) -> (..., 4, 4). Multiply [x, y, z, 1] in ego
+    metres, then divide rows 0 and 1 by row 2 (the depth) to get (u, v) in pixels.
+    """
+    k = torch.as_tensor(intrinsics, dtype=torch.float64)
+    c2e = torch.as_tensor(cam2ego, dtype=torch.float64)
+    k_pad = torch.zeros(k.shape[:-2] + (4, 4), dtype=torch.float64)
+    k_pad[..., :3, :3] = k
+    k_pad[..., 3, 3] = 1.0
+    return k_pad @ torch.linalg.inv(c2e)
+
+
+def resample_polylines(points: np.ndarray, n: int = NUM_POINTS) -> np.ndarray:
+    """n points even in arc length along each of M polylines: `linspace(0, L, n)` (design.md;
+    the rule of shapely's LineString.interpolate, which the reference evaluations use).
+
+    points (M, P, 2) with P >= 2 -> (M, n, 2) float64; first and last points are kept. Batched:
+    one np.interp over all rows, each row's arc length normalised to [0, 1] and shifted by
+    2 * row so that the rows stay apart and sorted (exact to ~1e-9 m). np.interp keeps repeated
+    vertices (zero-length steps); a zero-length polyline gives n copies of its point.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 3 or points.shape[1] < 2 or points.shape[2] != 2:
+        raise ValueError(f"points: expected shape (M, P >= 2, 2), got {points.shape}")
+    num, size = points.shape[:2]
+    seg = np.linalg.norm(np.diff(points, axis=1), axis=-1)                     # (M, P-1)
+    cum = np.concatenate([np.zeros((num, 1)), np.cumsum(seg, axis=1)], axis=1)  # (M, P)
+    total = cum[:, -1:]
+    u = np.where(total > 0, cum / np.where(total > 0, total, 1.0), np.linspace(0, 1, size))
+    shift = 2.0 * np.arange(num)[:, None]
+    xp, x = (u + shift).ravel(), (np.linspace(0.0, 1.0, n) + shift).ravel()
+    out = [np.interp(x, xp, points[..., c].ravel()) for c in range(2)]
+    return np.stack(out, -1).reshape(num, n, 2)
+
+
+def resample_polyline(points: np.ndarray, n: int = NUM_POINTS) -> np.ndarray:
+    """n points even in arc length along one polyline (resample_polylines of one row).
+
+    points (P, 2) with P >= 2 and length > 0 -> (n, 2) float64. First and last points are kept.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2:
+        raise ValueError(f"points: expected shape (P >= 2, 2), got {pts.shape}")
+    if not _polyline_length(pts) > 0:
+        raise ValueError("points: polyline has zero length")
+    return resample_polylines(pts[None], n)[0]
+
+
+def _polyline_length(pts: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+
+
+def _clip_open(pts: np.ndarray, half: np.ndarray) -> list[np.ndarray]:
+    """Cut an open polyline (P, 2) by the box |x| <= half[0], |y| <= half[1] (Liang-Barsky).
+
+    Returns the inside pieces, each (P_k, 2), in order along the line.
+    """
+    a, d = pts[:-1], np.diff(pts, axis=0)  # (S, 2) segment starts and directions
+    t0, t1 = np.zeros(len(d)), np.ones(len(d))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for k in range(2):  # each axis gives the entry/exit parameters of the slab |p_k| <= half_k
+            lo, hi = (-half[k] - a[:, k]) / d[:, k], (half[k] - a[:, k]) / d[:, k]
+            enter, leave = np.minimum(lo, hi), np.maximum(lo, hi)
+            inside = np.abs(a[:, k]) <= half[k]
+            flat = d[:, k] == 0  # parallel to the slab: all in or all out
+            enter = np.where(flat, np.where(inside, -np.inf, np.inf), enter)
+            leave = np.where(flat, np.where(inside, np.inf, -np.inf), leave)
+            t0, t1 = np.maximum(t0, enter), np.minimum(t1, leave)
+    pieces, cur, last = [], None, -2
+    for i in np.flatnonzero(t0 <= t1):  # segments with a part inside the box
+        if cur is None or i != last + 1 or t0[i] > 0:  # the line (re-)enters the box: new piece
+            if cur is not None:
+                pieces.append(np.array(cur))
+            cur = [a[i] + t0[i] * d[i]]
+        cur.append(a[i] + t1[i] * d[i])
+        last = i
+        if t1[i] < 1:  # the segment leaves the box
+            pieces.append(np.array(cur))
+            cur = None
+    if cur is not None:
+        pieces.append(np.array(cur))
+    return [np.clip(p, -half, half) for p in pieces]  # float round-off never leaves the ROI
+
+
+def _clip_polygon(ring: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """Sutherland-Hodgman: intersect a closed ring (P, 2) (last == first) with the ROI box.
+
+    Returns the clipped ring (Q, 2), closed again, or an empty (0, 2) array.
+    """
+    poly = ring[:-1]
+    for k in range(2):
+        for sign in (1.0, -1.0):  # the four half-planes sign * p_k <= half_k
+            if len(poly) == 0:
+                break
+            val = sign * poly[:, k] - half[k]  # <= 0 inside
+            nxt_val, nxt = np.roll(val, -1), np.roll(poly, -1, axis=0)
+            out = []
+            for p, q, vp, vq in zip(poly, nxt, val, nxt_val, strict=True):
+                if vp <= 0:
+                    out.append(p)
+                if (vp <= 0) != (vq <= 0):  # the edge crosses the line: add the crossing
+                    out.append(p + (q - p) * (vp / (vp - vq)))
+            poly = np.array(out).reshape(-1, 2)
+    area = 0.5 * abs(np.sum(poly[:, 0] * np.roll(poly[:, 1], -1) - np.roll(poly[:, 0], -1) * poly[:, 1]))
+    if len(poly) < 3 or area < 1e-9:  # nothing left, or a sliver along the ROI edge
+        return np.zeros((0, 2))
+    poly = np.clip(poly, -half, half)
+    return np.concatenate([poly, poly[:1]])
+
+
+def clip_elements(elements: list[MapElement], roi: tuple[float, float],
+                  area_classes: tuple[int, ...] = (0,), min_length: float = 1e-6) -> list[MapElement]:
+    """Clip ego-frame elements to the ROI box |x| <= rx/2, |y| <= ry/2 (shared by all loaders).
+
+    Open polylines are cut into their inside pieces. Closed elements of `area_classes` (ped
+    crossings) are areas: they are intersected as polygons and stay closed, the ROI edge becoming
+    part of the ring (MapTR clips crossing polygons by the patch). Other closed elements
+    (islands, medians as boundaries) are lines: fully inside they stay closed rings, otherwise
+    they are cut into open pieces. Every piece keeps the element's instance id; pieces shorter
+    than `min_length` metres are dropped.
+    """
+    half = np.array([roi[0] / 2, roi[1] / 2], dtype=np.float64)
+    out = []
+    for el in elements:
+        pts = np.asarray(el.points, dtype=np.float64)
+        inside = np.all(np.abs(pts) <= half, axis=1)
+        if inside.all():
+            pieces, closed = [pts], el.closed
+        elif el.closed and el.cls in area_classes:
+            pieces, closed = [_clip_polygon(pts, half)], True
+        elif el.closed:  # start the ring at an outside vertex, so no inside run wraps around
+            ring = pts[:-1]
+            first_out = int(np.flatnonzero(~inside[:-1])[0])
+            ring = np.roll(ring, -first_out, axis=0)
+            pieces, closed = _clip_open(np.concatenate([ring, ring[:1]]), half), False
+        else:
+            pieces, closed = _clip_open(pts, half), False
+        for p in pieces:
+            if len(p) >= 2 and _polyline_length(p) > min_length:
+                out.append(MapElement(el.cls, p, closed, el.instance_id))
+    return out
+
+
+def rasterize(elements: list[MapElement], roi: tuple[float, float], shape: tuple[int, int],
+              width: float | None = None) -> np.ndarray:
+    """BEV segmentation ground truth (3, H, W) float32 in {0, 1}, design.md's BEV layout.
+
+    Channel c is 1 on cells whose centre lies within width/2 of an element of class c (closed
+    rings are drawn as their outline). Column j is at x_j = -rx/2 + (j + 0.5) rx / W, row i at
+    y_i = ry/2 - (i + 0.5) ry / H. Default width: one cell diagonal, so lines come out 1-2 cells
+    wide and 8-connected. The distance is measured to points sampled every 1/8 cell along the
+    line, so it is exact to within 1/16 of a cell.
+    """
+    h, w = shape
+    rx, ry = roi
+    cw, ch = rx / w, ry / h
+    hw = (math.hypot(cw, ch) if width is None else width) / 2
+    out = np.zeros((3, h, w), dtype=np.float32)
+    step = min(cw, ch) / 8
+    kx, ky = int(math.ceil(hw / cw)) + 1, int(math.ceil(hw / ch)) + 1
+    ox, oy = np.meshgrid(np.arange(-kx, kx + 1), np.arange(-ky, ky + 1))  # candidate cell window
+    for el in elements:
+        pts = np.asarray(el.points, dtype=np.float64)
+        length = _polyline_length(pts)
+        if length <= 0:
+            continue
+        dense = resample_polyline(pts, max(2, int(math.ceil(length / step)) + 1))  # (K, 2)
+        j0 = np.floor((dense[:, 0] + rx / 2) / cw).astype(int)  # cell holding each sample
+        i0 = np.floor((ry / 2 - dense[:, 1]) / ch).astype(int)
+        jj = (j0[:, None] + ox.ravel()).ravel()  # (K * window,)
+        ii = (i0[:, None] + oy.ravel()).ravel()
+        xs = np.repeat(dense[:, 0], ox.size)
+        ys = np.repeat(dense[:, 1], ox.size)
+        near = (-rx / 2 + (jj + 0.5) * cw - xs) ** 2 + (ry / 2 - (ii + 0.5) * ch - ys) ** 2 <= hw * hw
+        ok = near & (jj >= 0) & (jj < w) & (ii >= 0) & (ii < h)
+        out[el.cls, ii[ok], jj[ok]] = 1.0
+    return out
+
+
+class FrameSource(Protocol):
+    """What the toy world, nuScenes and AV2 loaders all implement."""
+
+    def scenes(self) -> list[tuple[str, int]]:
+        """(scene name, number of frames) for every scene, in order."""
+
+    def frame(self, scene: str, index: int) -> Frame:
+        """Frame `index` of scene `scene`."""
+
+
+class ClipDataset(torch.utils.data.Dataset):
+    """Clips of `clip_len` consecutive frames of one scene (design.md), generated on access.
+
+    Clips start every `stride` frames (default: clip_len, so clips tile each scene without
+    overlap); scenes shorter than clip_len give no clip. Elements are re-clipped to `roi`, so a
+    source with a larger ROI can feed a smaller one. `roi` and `seg_shape` are kept for
+    `collate`, the DataLoader collate_fn: `DataLoader(ds, collate_fn=ds.collate)`.
+    """
+
+    def __init__(self, source: FrameSource, clip_len: int, roi: tuple[float, float],
+                 seg_shape: tuple[int, int], stride: int | None = None):
+        stride = clip_len if stride is None else stride
+        if clip_len < 1:
+            raise ValueError(f"clip_len: must be >= 1, got {clip_len}")
+        if stride < 1:
+            raise ValueError(f"stride: must be >= 1, got {stride}")
+        self.source, self.clip_len, self.roi, self.seg_shape = source, clip_len, roi, seg_shape
+        self.index = [(name, start) for name, n in source.scenes()
+                      for start in range(0, n - clip_len + 1, stride)]
+        if not self.index:
+            raise ValueError(f"clip_len: no scene has {clip_len} frames")
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, i: int) -> list[Frame]:
+        scene, start = self.index[i]
+        clip = [self.source.frame(scene, start + t) for t in range(self.clip_len)]
+        for f in clip:
+            f.elements = clip_elements(f.elements, self.roi)
+        return clip
+
+    def collate(self, clips: list[list[Frame]]) -> Batch:
+        return collate_clips(clips, self.roi, self.seg_shape)
+
+
+@dataclass
+class Batch:
+    """B clips of T frames, padded to E = the most elements of any frame in the batch."""
+    images: torch.Tensor  # (B, T, N, 3, H, W) float32
+    ego2img: torch.Tensor  # (B, T, N, 4, 4) float32
+    ego2global: torch.Tensor  # (B, T, 4, 4) float64
+    gt_labels: torch.Tensor  # (B, T, E) long (0 on padding)
+    gt_points: torch.Tensor  # (B, T, E, NUM_POINTS, 2) float32, ego metres, arc-length samples
+    gt_closed: torch.Tensor  # (B, T, E) bool
+    gt_ids: torch.Tensor  # (B, T, E) long, instance ids (-1 on padding)
+    gt_mask: torch.Tensor  # (B, T, E) bool, True for real elements
+    gt_seg: torch.Tensor  # (B, T, 3, Hs, Ws) float32
+    scenes: list[str]  # (B,)
+    frames: list[list[Frame]] = field(repr=False)  # the raw frames, for plotting / evaluation
+
+    def to(self, device: torch.device | str) -> Batch:
+        """Move every tensor (not the raw frames) to `device`."""
+        moved = {f.name: getattr(self, f.name).to(device) for f in dataclasses.fields(self)
+                 if isinstance(getattr(self, f.name), torch.Tensor)}
+        return dataclasses.replace(self, **moved)
+
+
+def collate_clips(clips: list[list[Frame]], roi: tuple[float, float], seg_shape: tuple[int, int]) -> Batch:
+    """Stack B clips of T frames into a Batch; elements are padded to the batch maximum E.
+
+    E may be 0 when no frame has an element. Every clip must have the same T and camera setup.
+    """
+    b, t = len(clips), len(clips[0])
+    if any(len(c) != t for c in clips):
+        raise ValueError(f"clips: all clips must have the same length, got {[len(c) for c in clips]}")
+    e = max(len(f.elements) for c in clips for f in c)
+    labels = torch.zeros(b, t, e, dtype=torch.long)
+    points = torch.zeros(b, t, e, NUM_POINTS, 2, dtype=torch.float32)
+    closed = torch.zeros(b, t, e, dtype=torch.bool)
+    ids = torch.full((b, t, e), -1, dtype=torch.long)
+    seg = torch.zeros(b, t, 3, *seg_shape, dtype=torch.float32)
+    for i, clip in enumerate(clips):
+        for j, f in enumerate(clip):
+            for k, el in enumerate(f.elements):
+                labels[i, j, k], closed[i, j, k], ids[i, j, k] = el.cls, el.closed, el.instance_id
+                points[i, j, k] = torch.from_numpy(resample_polyline(el.points))
+            seg[i, j] = torch.from_numpy(rasterize(f.elements, roi, seg_shape))
+    frames = [f for c in clips for f in c]
+    return Batch(
+        images=torch.stack([f.images for f in frames]).reshape(b, t, *frames[0].images.shape),
+        ego2img=ego2img(torch.stack([f.intrinsics for f in frames]),
+                        torch.stack([f.cam2ego for f in frames])).float().reshape(
+                            b, t, *frames[0].cam2ego.shape),
+        ego2global=torch.stack([f.ego2global for f in frames]).double().reshape(b, t, 4, 4),
+        gt_labels=labels, gt_points=points, gt_closed=closed, gt_ids=ids, gt_mask=ids >= 0,
+        gt_seg=seg, scenes=[c[0].scene for c in clips], frames=[list(c) for c in clips])
+
+
+# ----------------------------------------------------------------------------------------------
+# Figure and command line (the toy world's preview, statistics, benchmark)
+# ----------------------------------------------------------------------------------------------
+
+def plot_frame(frame: Frame, roi: tuple[float, float], seg_shape: tuple[int, int], path: str,
+               names: tuple[str, ...] | None = None) -> None:
+    """Save a figure: the camera images with the ground truth projected, and the BEV ground truth."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = frame.images.shape[0]
+    cols = min(3, n)
+    rows = (n + cols - 1) // cols
+    fig = plt.figure(figsize=(4 * cols + 5, 2.6 * rows + 0.6))
+    grid = fig.add_gridspec(rows, cols + 2)
+    proj = ego2img(frame.intrinsics, frame.cam2ego).numpy()  # (N, 4, 4)
+    h, w = frame.images.shape[2:]
+    for c in range(n):
+        ax = fig.add_subplot(grid[c // cols, c % cols])
+        ax.imshow(frame.images[c].permute(1, 2, 0).numpy(), extent=(0, w, h, 0), interpolation="nearest")
+        for el in frame.elements:
+            dense = resample_polyline(el.points, 200)
+            p = np.c_[dense, np.zeros(len(dense)), np.ones(len(dense))] @ proj[c].T
+            with np.errstate(divide="ignore", invalid="ignore"):
+                uv = np.where(p[:, 2:3] > 0.5, p[:, :2] / p[:, 2:3], np.nan)
+            ax.plot(uv[:, 0], uv[:, 1], color=CLASS_COLORS[el.cls], lw=1)
+        ax.set_xlim(0, w)
+        ax.set_ylim(h, 0)
+        ax.set_title(names[c] if names else f"camera {c}", fontsize=8)
+        ax.axis("off")
+    ax = fig.add_subplot(grid[:, cols:])
+    seg = rasterize(frame.elements, roi, seg_shape)
+    rgb = np.ones((*seg_shape, 3))
+    for k, colour in enumerate(CLASS_COLORS):
+        rgb[seg[k] > 0] = 0.6 + 0.4 * np.array(matplotlib.colors.to_rgb(colour))
+    ax.imshow(rgb, extent=(-roi[0] / 2, roi[0] / 2, -roi[1] / 2, roi[1] / 2))
+    for el in frame.elements:
+        ax.plot(el.points[:, 0], el.points[:, 1], color=CLASS_COLORS[el.cls], lw=1.5)
+        fixed = resample_polyline(el.points)
+        ax.plot(fixed[:, 0], fixed[:, 1], ".", color=CLASS_COLORS[el.cls], ms=3)
+        ax.text(*fixed[NUM_POINTS // 2], str(el.instance_id), fontsize=6)
+    ax.plot([0], [0], "k^", ms=6)
+    ax.set_aspect("equal")
+    ax.set_title(f"{frame.scene} frame {frame.frame}: BEV ground truth (x forward, y left)", fontsize=8)
+    handles = [matplotlib.lines.Line2D([], [], color=c, label=k)
+               for k, c in zip(CLASSES, CLASS_COLORS, strict=True)]
+    ax.legend(handles=handles, fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> None:
+    # imported here, not at the top: toy_world builds on this module
+    from toy_world import TOY_PRESETS, ToyConfig, ToyWorld, bench, element_stats, parse_overrides, toy_config
+
+    parser = argparse.ArgumentParser(
+        description="Toy world for mapexpert: preview a frame, benchmark generation, element statistics.",
+        epilog="ToyConfig fields (override with --set FIELD=VALUE, repeatable): "
+               + ", ".join(f"{f.name}={f.default!r}" for f in dataclasses.fields(ToyConfig)))
+    parser.add_argument("--preview", metavar="OUT.png", help="save the cameras + BEV ground truth of a frame")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="scene seed for --preview (default: the split's first scene)")
+    parser.add_argument("--frame", type=int, default=0, help="frame index for --preview")
+    parser.add_argument("--split", choices=("train", "val"), default="train")
+    parser.add_argument("--bench", action="store_true", help="frames generated per second on one core")
+    parser.add_argument("--bench-frames", type=int, default=300, help="frames to time in --bench")
+    parser.add_argument("--stats", type=int, metavar="SCENES", default=0,
+                        help="element counts per frame and class over the first SCENES scenes of the split")
+    parser.add_argument("--preset", default="default", choices=list(TOY_PRESETS))
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="override a ToyConfig field (repeatable), e.g. --set image_size=96,168")
+    args = parser.parse_args(argv)
+    try:
+        cfg = toy_config(args.preset, **parse_overrides(args.set))
+        if args.seed is not None:  # a split of one scene: the scene of that seed
+            other = "val" if args.split == "train" else "train"
+            fields = {f"{args.split}_seed": args.seed, f"{args.split}_scenes": 1}
+            start, n = getattr(cfg, f"{other}_seed"), getattr(cfg, f"{other}_scenes")
+            if start <= args.seed < start + n:
+                fields[f"{other}_seed"] = args.seed + 1
+            cfg = dataclasses.replace(cfg, **fields)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
+    world = ToyWorld(cfg, args.split)
+    if not (args.preview or args.bench or args.stats):
+        parser.print_help()
+        return
+    if args.preview:
+        name = world.scenes()[0][0]
+        f = world.frame(name, args.frame)
+        plot_frame(f, cfg.roi, cfg.seg_shape, args.preview, cfg.cameras)
+        counts = [sum(e.cls == k for e in f.elements) for k in range(3)]
+        print(f"wrote {args.preview}: {name} frame {args.frame}, elements "
+              + ", ".join(f"{c} {k}" for k, c in zip(CLASSES, counts, strict=True)))
+    if args.stats:
+        element_stats(world, args.stats)
+    if args.bench:
+        bench(world, args.bench_frames)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,365 @@
+"""Argoverse 2 sensor-dataset loader: feather poses and calibration, seven ring cameras, the log map.
+
+A frame is a LiDAR sweep of a log (10 Hz), subsampled by `interval` (MapTracker and MapTR v2
+evaluate with 4, StreamMapNet uses 5; reference/real_data.md §5), with the nearest image of each
+ring camera (none farther than 33.3/2 ms, as av2's SynchronizationDB). The pose is
+`city_SE3_egovehicle` at the sweep's timestamp (an exact match, as av2 requires). The log's map
+JSON gives the paper's three classes in 2-D (StreamMapNet and MapTracker use coords_dim=2):
+
+  divider       MapTR v2's rule, which MapTracker also follows: for every lane segment that is not
+                in an intersection, the boundary on each side that has a neighbour lane, once per
+                neighbour pair; pieces that meet end to end are chained (shapely linemerge). The
+                paint mark type is not used. Chosen because it is the tracking reference's rule
+                and is purely topological: one line per lane pair, no geometric de-duplication
+                heuristics, and an id that comes straight from the two lane ids.
+  ped_crossing  Polygon(edge1 + reversed edge2), overlapping ones merged, closed outline (CCW)
+  boundary      outline of the union of the drivable areas (exteriors CW, holes CCW)
+
+Ids are stable across the frames of a log: divider = the smallest lane-id pair of its chain,
+ped_crossing = the smallest crossing id it merges, boundary = the ring's geometry in the union
+(realdata.ring_key; realdata.py holds the helpers this module shares with nuscenes.py). Logs with
+known map changes are excluded by splits/av2_map_change_logs.txt.
+
+The cameras' `cam2ego` is the fixed calibration; the camera images are up to 16.7 ms from the
+sweep, and the ego motion over that time is not compensated (as StreamMapNet).
+
+    python argoverse2.py --dataroot /data/av2/sensor --subset val
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from data import Frame
+from realdata import (
+    SPLIT_DIR,
+    WorldElement,
+    WorldMap,
+    boundary_outlines,
+    check_image_size,
+    check_roi,
+    crossing_outlines,
+    field,
+    load_image,
+    make_frame,
+    pose_matrix,
+    print_summary,
+    read_json,
+    read_split,
+    scale_intrinsics,
+    stable_id,
+)
+
+try:
+    import pyarrow
+    import pyarrow.feather
+    import shapely
+    from shapely.geometry import LineString, Polygon
+    from shapely.ops import linemerge
+except ImportError as e:  # the toy path never imports this module; real data needs the extra
+    raise ImportError("the Argoverse 2 loader needs pyarrow and shapely: "
+                      "pip install -r requirements-real.txt") from e
+
+RING_CAMERAS = ("ring_front_center", "ring_front_left", "ring_front_right", "ring_rear_left",
+                "ring_rear_right", "ring_side_left", "ring_side_right")
+SYNC_TOLERANCE_NS = int(33.3e6 / 2)  # nearest ring image must be this close to the sweep (av2)
+POSE_COLUMNS = ("qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")
+INTRINSIC_COLUMNS = ("sensor_name", "fx_px", "fy_px", "cx_px", "cy_px", "height_px", "width_px")
+EXCLUDE_FILE = "av2_map_change_logs.txt"
+SUBSETS = ("train", "val", "test")  # the official split is the folder a log lies in
+
+
+def read_feather(path: Path, columns: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """The named columns of a feather (Arrow IPC) file as numpy arrays; bad files raise naming it."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: file not found")
+    try:
+        table = pyarrow.feather.read_table(path)
+    except (pyarrow.ArrowException, OSError) as e:
+        raise ValueError(f"{path}: not a readable feather file ({e})") from e
+    missing = [c for c in columns if c not in table.column_names]
+    if missing:
+        raise ValueError(f"{path}: feather file lacks the columns {missing} (has {table.column_names})")
+    return {c: np.asarray(table.column(c).to_pylist()) for c in columns}
+
+
+def pose_rows(cols: dict[str, np.ndarray]) -> list[np.ndarray]:
+    """(4, 4) matrices of the rows of a table with the columns qw..qz, tx_m..tz_m."""
+    q = np.stack([cols[c] for c in POSE_COLUMNS[:4]], axis=1).astype(np.float64)
+    t = np.stack([cols[c] for c in POSE_COLUMNS[4:]], axis=1).astype(np.float64)
+    return [pose_matrix(qi, ti) for qi, ti in zip(q, t, strict=True)]
+
+
+def timestamps_in(folder: Path, suffix: str) -> np.ndarray:
+    """Sorted int timestamps of the files `<folder>/<timestamp_ns><suffix>` (av2 globs names only)."""
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: folder not found")
+    stamps = []
+    for f in folder.iterdir():
+        if f.suffix == suffix:
+            try:
+                stamps.append(int(f.stem.split("_")[-1]))
+            except ValueError:
+                raise ValueError(f"{f}: file name is not <timestamp_ns>{suffix}") from None
+    if not stamps:
+        raise ValueError(f"{folder}: no {suffix} files")
+    return np.array(sorted(stamps), dtype=np.int64)
+
+
+def xy_points(points, where: str) -> np.ndarray:
+    """(P, 2) x, y of a list of {"x", "y", "z"} points (the map is used in 2-D)."""
+    if not isinstance(points, list) or len(points) < 2:
+        raise ValueError(f"{where}: expected a list of at least 2 points")
+    return np.array([[float(field(p, "x", where)), float(field(p, "y", where))] for p in points])
+
+
+def read_log_map(path: Path) -> WorldMap:
+    """The three classes of an AV2 log map JSON, in city coordinates."""
+    m = read_json(path)
+    layers = ("lane_segments", "pedestrian_crossings", "drivable_areas")
+    if not isinstance(m, dict) or any(not isinstance(m.get(k), dict) for k in layers):
+        raise ValueError(f"{path}: a log map must be a JSON object with the dicts {list(layers)}")
+    lanes = {int(field(r, "id", f"{path} lane_segments")): r for r in m["lane_segments"].values()}
+
+    # Dividers: MapTR v2's neighbour rule, one piece per neighbour pair.
+    pieces: dict[tuple[int, int], np.ndarray] = {}
+    for lane_id in sorted(lanes):
+        lane, where = lanes[lane_id], f"{path} lane_segments[{lane_id}]"
+        if field(lane, "is_intersection", where):
+            continue
+        for side in ("left", "right"):
+            neighbour = field(lane, f"{side}_neighbor_id", where)
+            if neighbour is None:
+                continue
+            pair = (min(lane_id, int(neighbour)), max(lane_id, int(neighbour)))
+            if pair not in pieces:
+                boundary = f"{side}_lane_boundary"
+                pieces[pair] = xy_points(field(lane, boundary, where), f"{where}.{boundary}")
+    elements = chain_dividers(pieces)
+
+    crossings = []
+    for r in m["pedestrian_crossings"].values():
+        where = f"{path} pedestrian_crossings[{r.get('id')}]"
+        ring = np.concatenate([xy_points(field(r, "edge1", where), where),
+                               xy_points(field(r, "edge2", where), where)[::-1]])
+        crossings.append((str(field(r, "id", where)), Polygon(ring)))
+    elements += crossing_outlines(crossings)
+
+    areas = []
+    for r in m["drivable_areas"].values():
+        where = f"{path} drivable_areas[{r.get('id')}]"
+        ring = xy_points(field(r, "area_boundary", where), where)  # stored open; Polygon closes it
+        if len(ring) < 3:
+            raise ValueError(f"{where}: area_boundary has {len(ring)} points, need 3")
+        areas.append(Polygon(ring))
+    elements += boundary_outlines(areas)
+    return WorldMap(elements)
+
+
+def chain_dividers(pieces: dict[tuple[int, int], np.ndarray]) -> list[WorldElement]:
+    """Join divider pieces that meet end to end into longer lines (shapely linemerge stops where
+    three or more meet); each line's id is the smallest lane pair among its pieces."""
+    if not pieces:
+        return []
+    lines = [LineString(p) for p in pieces.values()]
+    merged = linemerge(lines)
+    merged = list(merged.geoms) if merged.geom_type == "MultiLineString" else [merged]
+    owner: dict[int, tuple[int, int]] = {}
+    tree = shapely.STRtree(merged)
+    for pair, line in zip(pieces, lines, strict=True):
+        mid = line.interpolate(0.5, normalized=True)  # a piece's midpoint lies on its merged line
+        hit = min(tree.query(mid, predicate="dwithin", distance=1e-6))
+        owner[hit] = min(owner.get(hit, pair), pair)
+    return [WorldElement(1, np.asarray(line.coords)[:, :2], False, stable_id(f"divider:{a}-{b}"))
+            for i, line in enumerate(merged) for a, b in [owner[i]]]
+
+
+@dataclass
+class Sweep:
+    timestamp_ns: int
+    ego2global: np.ndarray        # (4, 4) city_SE3_egovehicle at the sweep
+    images: list[Path]            # one per ring camera, RING_CAMERAS order
+
+
+@dataclass
+class Log:
+    sweeps: list[Sweep]           # the frames, subsampled, in time order
+    K: list[np.ndarray]           # (3, 3) per camera, for the stored images
+    size_wh: list[tuple[int, int]]
+    cam2ego: list[np.ndarray]     # (4, 4) per camera (egovehicle_SE3_sensor)
+    world: WorldMap
+
+
+class Argoverse2Source:
+    """FrameSource over AV2 sensor-dataset log folders (see make_source for splits and exclusions).
+
+    log_dirs: folders `<split>/<log_id>/` with city_SE3_egovehicle.feather, calibration/,
+    map/log_map_archive_*.json, sensors/lidar/*.feather and sensors/cameras/<ring camera>/*.jpg.
+    Everything except the images is read and checked here, so bad input fails at construction.
+    """
+
+    def __init__(self, log_dirs: list[Path], roi=(60.0, 30.0), image_size=(480, 800), interval: int = 4):
+        if int(interval) != interval or interval < 1:
+            raise ValueError(f"interval must be a positive int, got {interval!r}")
+        self.roi = check_roi(roi)
+        self.image_size = check_image_size(image_size)
+        self.interval = int(interval)
+        self._logs: dict[str, Log] = {}
+        start = time.time()
+        for i, d in enumerate(log_dirs):
+            self._logs[Path(d).name] = self._read_log(Path(d))
+            if (i + 1) % 50 == 0 and i + 1 < len(log_dirs):
+                eta = (time.time() - start) / (i + 1) * (len(log_dirs) - i - 1)
+                print(f"argoverse2: read {i + 1}/{len(log_dirs)} logs, ETA {eta:.0f} s")
+
+    def _read_log(self, log_dir: Path) -> Log:
+        if not log_dir.is_dir():
+            raise FileNotFoundError(f"{log_dir}: log folder not found")
+        calib_path = log_dir / "calibration" / "egovehicle_SE3_sensor.feather"
+        calib = read_feather(calib_path, ("sensor_name", *POSE_COLUMNS))
+        cam2ego = dict(zip(calib["sensor_name"].tolist(), pose_rows(calib), strict=True))
+        intr_path = log_dir / "calibration" / "intrinsics.feather"
+        intr = read_feather(intr_path, INTRINSIC_COLUMNS)
+        rows = {name: i for i, name in enumerate(intr["sensor_name"].tolist())}
+        for cam in RING_CAMERAS:
+            if cam not in cam2ego:
+                raise ValueError(f"{calib_path}: no row for sensor {cam!r}")
+            if cam not in rows:
+                raise ValueError(f"{intr_path}: no row for sensor {cam!r}")
+        K = [np.array([[intr["fx_px"][rows[c]], 0.0, intr["cx_px"][rows[c]]],
+                       [0.0, intr["fy_px"][rows[c]], intr["cy_px"][rows[c]]],
+                       [0.0, 0.0, 1.0]], dtype=np.float64) for c in RING_CAMERAS]
+        size_wh = [(int(intr["width_px"][rows[c]]), int(intr["height_px"][rows[c]])) for c in RING_CAMERAS]
+
+        pose_path = log_dir / "city_SE3_egovehicle.feather"
+        poses = read_feather(pose_path, ("timestamp_ns", *POSE_COLUMNS))
+        pose_at = dict(zip(poses["timestamp_ns"].astype(np.int64).tolist(), pose_rows(poses), strict=True))
+
+        # Nearest ring image per sweep; a sweep that lacks one within tolerance is not a frame.
+        lidar = timestamps_in(log_dir / "sensors" / "lidar", ".feather")
+        cam_dirs = [log_dir / "sensors" / "cameras" / c for c in RING_CAMERAS]
+        nearest, ok = [], np.ones(len(lidar), dtype=bool)
+        for folder in cam_dirs:
+            stamps = timestamps_in(folder, ".jpg")
+            j = np.searchsorted(stamps, lidar)  # stamps[j - 1] < lidar <= stamps[j]
+            lo, hi = np.clip(j - 1, 0, len(stamps) - 1), np.clip(j, 0, len(stamps) - 1)
+            best = stamps[np.where(np.abs(stamps[lo] - lidar) <= np.abs(stamps[hi] - lidar), lo, hi)]
+            nearest.append(best)
+            ok &= np.abs(best - lidar) <= SYNC_TOLERANCE_NS
+        if not ok.any():
+            raise ValueError(f"{log_dir}: no LiDAR sweep has all {len(RING_CAMERAS)} ring images within "
+                             f"{SYNC_TOLERANCE_NS / 1e6:.2f} ms")
+        if not ok.all():
+            print(f"argoverse2: {log_dir.name}: {int((~ok).sum())} of {len(lidar)} sweeps lack a ring "
+                  f"image within {SYNC_TOLERANCE_NS / 1e6:.2f} ms and are not used")
+        sweeps = []
+        for k in np.flatnonzero(ok)[::self.interval]:
+            ts = int(lidar[k])
+            if ts not in pose_at:
+                raise ValueError(f"{pose_path}: no pose at LiDAR timestamp {ts}")
+            images = [d / f"{int(stamps[k])}.jpg" for d, stamps in zip(cam_dirs, nearest, strict=True)]
+            sweeps.append(Sweep(ts, pose_at[ts], images))
+
+        maps = sorted((log_dir / "map").glob("log_map_archive_*.json"))
+        if len(maps) != 1:
+            raise FileNotFoundError(f"{log_dir / 'map'}: expected one log_map_archive_*.json, "
+                                    f"found {len(maps)}")
+        return Log(sweeps, K, size_wh, [cam2ego[c] for c in RING_CAMERAS], read_log_map(maps[0]))
+
+    def scenes(self) -> list[tuple[str, int]]:
+        return [(name, len(log.sweeps)) for name, log in self._logs.items()]
+
+    def frame(self, scene: str, index: int) -> Frame:
+        if scene not in self._logs:
+            raise KeyError(f"log {scene!r} is not in this source")
+        log = self._logs[scene]
+        if not 0 <= index < len(log.sweeps):
+            raise IndexError(f"log {scene!r} has {len(log.sweeps)} frames, asked for {index}")
+        sweep = log.sweeps[index]
+        images, intrinsics = [], []
+        for path, K, size in zip(sweep.images, log.K, log.size_wh, strict=True):
+            image, (sx, sy) = load_image(path, self.image_size, size)
+            images.append(image)
+            intrinsics.append(scale_intrinsics(K, sx, sy))
+        elements = log.world.to_ego(sweep.ego2global, self.roi)
+        return make_frame(images, intrinsics, log.cam2ego, sweep.ego2global, scene, index,
+                          sweep.timestamp_ns / 1e9, elements)
+
+
+def read_exclusions(split_dir: Path | str = SPLIT_DIR) -> list[str]:
+    """Log ids (or id prefixes of at least 8 characters) that must not be used; '#' starts a comment."""
+    path = Path(split_dir) / EXCLUDE_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: exclusion list not found")
+    entries = [line.split("#", 1)[0].strip() for line in path.read_text().splitlines()]
+    entries = [e for e in entries if e]
+    short = [e for e in entries if len(e) < 8]
+    if short:
+        raise ValueError(f"{path}: entries must be log ids or prefixes of >= 8 characters, got {short}")
+    return entries
+
+
+def make_source(dataroot, subset: str = "train", split: str = "original", roi=(60.0, 30.0),
+                image_size=(480, 800), interval: int = 4,
+                split_dir: Path | str = SPLIT_DIR) -> Argoverse2Source:
+    """The AV2 FrameSource of one subset of a split (what train.py / eval.py call).
+
+    dataroot: the sensor dataset folder with train/, val/ (and test/) of log folders.
+    subset:   "train" | "val" ("test" too for the original split)
+    split:    "original" = the logs in `<dataroot>/<subset>/`; "geo" = StreamMapNet's
+              geographically disjoint lists (splits/av2_geo_*.txt), drawn from train, val and test
+    Logs of the exclusion list are dropped, and listed logs that are not on disk are left out; both
+    are counted in a printed line. No log left is an error.
+    """
+    dataroot = Path(dataroot)
+    if not dataroot.is_dir():
+        raise FileNotFoundError(f"{dataroot}: Argoverse 2 dataroot not found")
+    if split == "original":
+        if subset not in SUBSETS:
+            raise ValueError(f"subset must be one of {SUBSETS}, got {subset!r}")
+        folder = dataroot / subset
+        if not folder.is_dir():
+            raise FileNotFoundError(f"{folder}: no {subset} folder in the Argoverse 2 dataroot")
+        log_dirs = sorted(p for p in folder.iterdir() if p.is_dir())
+        source = str(folder)
+    elif split == "geo":
+        if subset not in ("train", "val"):
+            raise ValueError(f"subset must be 'train' or 'val' for the geo split, got {subset!r}")
+        listed = read_split(f"av2_geo_{subset}", split_dir)
+        found = {p.name: p for s in SUBSETS if (dataroot / s).is_dir() for p in (dataroot / s).iterdir()}
+        log_dirs = [found[name] for name in listed if name in found]
+        if len(log_dirs) < len(listed):
+            print(f"argoverse2: {len(log_dirs)} of the {len(listed)} logs of av2_geo_{subset}.txt "
+                  f"are in {dataroot}")
+        source = f"av2_geo_{subset}.txt"
+    else:
+        raise ValueError(f"split must be 'original' or 'geo', got {split!r}")
+    excluded = read_exclusions(split_dir)
+    kept = [d for d in log_dirs if not any(d.name.startswith(e) for e in excluded)]
+    if len(kept) < len(log_dirs):
+        print(f"argoverse2: left out {len(log_dirs) - len(kept)} logs with known map changes "
+              f"({EXCLUDE_FILE})")
+    if not kept:
+        raise ValueError(f"{dataroot}: no usable log for {source}")
+    return Argoverse2Source(kept, roi=roi, image_size=image_size, interval=interval)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description="Summarise an Argoverse 2 split as this project loads it: logs, "
+                                "frames, and the map elements of one frame.")
+    p.add_argument("--dataroot", required=True, help="sensor dataset folder with train/ val/ test/ logs")
+    p.add_argument("--split", default="original", choices=("original", "geo"), help="log split")
+    p.add_argument("--subset", default="val", help="train | val (| test for the original split)")
+    p.add_argument("--roi", type=float, nargs=2, default=(60.0, 30.0), help="ROI size x, y in metres")
+    p.add_argument("--image-size", type=int, nargs=2, default=(480, 800), help="image H W")
+    p.add_argument("--interval", type=int, default=4, help="keep every n-th LiDAR sweep (10 Hz)")
+    args = p.parse_args(argv)
+    print_summary(make_source(args.dataroot, args.subset, args.split, args.roi, args.image_size,
+                              args.interval))
+
+if __name__ == "__main__":
+    main()

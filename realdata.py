@@ -1,0 +1,281 @@
+"""Real data: what every real-data loader (nuscenes.py, argoverse2.py) shares.
+
+- split files (`splits/`), each checked against its expected number of names;
+- JSON files and record fields whose errors name the file and the record;
+- 4x4 `a2b` poses from (w, x, y, z) quaternions; the checks of a loader's ROI and image size;
+- camera images read and resized, with their intrinsics scaled to match;
+- stable instance ids from string keys;
+- the map elements of one map in global (city) coordinates, with the outlines of merged ped
+  crossings and road boundaries, cut into a frame's ego frame by `WorldMap.to_ego` (clipped to
+  the ROI by `data.clip_elements`, so instance ids are stable across frames);
+- the assembly of a `data.Frame`, and the summary the loaders' command lines print.
+
+No devkit is needed: json, numpy, shapely and PIL suffice.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image, UnidentifiedImageError
+
+from data import Frame, MapElement, clip_elements
+
+try:
+    import shapely
+    from shapely.geometry import Polygon
+    from shapely.geometry.polygon import orient
+    from shapely.ops import unary_union
+except ImportError as e:  # the toy path never imports this module; real data needs the extra
+    raise ImportError("the real-data loaders need shapely: pip install -r requirements-real.txt") from e
+
+SPLIT_DIR = Path(__file__).resolve().with_name("splits")
+
+# Expected number of names in each split file; a file with another count is refused, so a truncated
+# or wrong list cannot pass unnoticed. Sources are in splits/README.md.
+SPLIT_COUNTS = {
+    "nuscenes_train": 700, "nuscenes_val": 150, "nuscenes_test": 150,          # official
+    "nuscenes_mini_train": 8, "nuscenes_mini_val": 2,                          # official v1.0-mini
+    "nuscenes_geo_train": 698, "nuscenes_geo_val": 148,                        # StreamMapNet
+    "av2_geo_train": 749, "av2_geo_val": 149,                                  # StreamMapNet
+}
+# Where to get a split file that is not vendored in splits/.
+SPLIT_SOURCES = {
+    "nuscenes_geo_train": "TRAIN_SCENES in StreamMapNet's tools/data_converter/nusc_split.py",
+    "nuscenes_geo_val": "VAL_SCENES in StreamMapNet's tools/data_converter/nusc_split.py",
+    "av2_geo_train": "StreamMapNet's tools/data_converter/av2_train_split.txt",
+    "av2_geo_val": "StreamMapNet's tools/data_converter/av2_val_split.txt",
+}
+
+
+def read_split(name: str, split_dir: Path | str = SPLIT_DIR) -> list[str]:
+    """Names in `<split_dir>/<name>.txt`: one scene name or log id per line; '#' starts a comment."""
+    path = Path(split_dir) / f"{name}.txt"
+    if not path.is_file():
+        where = SPLIT_SOURCES.get(name)
+        hint = f"; copy it there from {where}, one name per line" if where else ""
+        raise FileNotFoundError(f"{path}: split file not found{hint}")
+    names = [line.split("#", 1)[0].strip() for line in path.read_text().splitlines()]
+    names = [n for n in names if n]
+    if len(set(names)) != len(names):
+        raise ValueError(f"{path}: split file lists some names more than once")
+    expected = SPLIT_COUNTS.get(name)
+    if expected is not None and len(names) != expected:
+        raise ValueError(f"{path}: split file has {len(names)} names, expected {expected}")
+    return names
+
+
+def read_json(path: Path):
+    """Parse a JSON file; a missing or malformed file raises an error that names it."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: file not found")
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: malformed JSON ({e.msg} at line {e.lineno} column {e.colno})") from e
+
+
+def field(record: dict, key: str, where: str):
+    """record[key], or a ValueError naming the table/file and the record."""
+    try:
+        return record[key]
+    except (KeyError, TypeError):
+        ident = record.get("token", record.get("id", "?")) if isinstance(record, dict) else repr(record)
+        raise ValueError(f"{where}: record {ident!r} lacks field {key!r}") from None
+
+
+def quat_to_matrix(q) -> np.ndarray:
+    """(w, x, y, z) quaternion -> (3, 3) rotation matrix (both datasets store w first)."""
+    q = np.asarray(q, dtype=np.float64)
+    n = np.linalg.norm(q)
+    if q.shape != (4,) or not np.isfinite(n) or n == 0:
+        raise ValueError(f"quaternion must be 4 finite numbers, not all zero; got {q.tolist()}")
+    w, x, y, z = q / n
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def pose_matrix(rotation_wxyz, translation) -> np.ndarray:
+    """4x4 a2b matrix from a (w, x, y, z) rotation and a translation (float64)."""
+    t = np.asarray(translation, dtype=np.float64)
+    if t.shape != (3,):
+        raise ValueError(f"translation must have 3 numbers, got {t.tolist()}")
+    T = np.eye(4)
+    T[:3, :3] = quat_to_matrix(rotation_wxyz)
+    T[:3, 3] = t
+    return T
+
+
+def check_image_size(image_size) -> tuple[int, int]:
+    """(H, W) of the images a loader returns: two positive ints."""
+    if len(image_size) != 2 or any(int(s) != s or s <= 0 for s in image_size):
+        raise ValueError(f"image_size must be (H, W) positive ints, got {image_size!r}")
+    return int(image_size[0]), int(image_size[1])
+
+
+def check_roi(roi) -> tuple[float, float]:
+    """(rx, ry) ego-centred region of interest in metres, x forward (design.md)."""
+    if len(roi) != 2 or not all(np.isfinite(r) and r > 0 for r in roi):
+        raise ValueError(f"roi must be (rx, ry) positive metres, got {roi!r}")
+    return float(roi[0]), float(roi[1])
+
+
+def load_image(path: Path, size_hw: tuple[int, int], expected_wh: tuple[int, int] | None = None):
+    """Read a JPEG/PNG, resize it to (H, W); returns ((3, H, W) float32 in [0, 1], (sx, sy)).
+
+    (sx, sy) = new size / stored size. `expected_wh` is the size the dataset's calibration was made
+    for; a different stored size raises, because the intrinsics would no longer match.
+    """
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: image not found")
+    try:
+        with Image.open(path) as im:
+            im = im.convert("RGB")
+    except (UnidentifiedImageError, OSError) as e:
+        raise ValueError(f"{path}: unreadable image ({e})") from e
+    w0, h0 = im.size
+    if expected_wh is not None and (w0, h0) != tuple(expected_wh):
+        raise ValueError(f"{path}: image is {w0}x{h0}, the dataset says {expected_wh[0]}x{expected_wh[1]}")
+    h, w = size_hw
+    if (w, h) != (w0, h0):
+        im = im.resize((w, h), Image.BILINEAR)
+    pixels = torch.from_numpy(np.asarray(im, dtype=np.uint8).copy())  # (H, W, 3)
+    return pixels.permute(2, 0, 1).float() / 255.0, (w / w0, h / h0)
+
+
+def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """Intrinsics of an image resized by (sx, sy): K' = diag(sx, sy, 1) @ K.
+
+    Exact when pixel (i, j) covers [j, j+1) x [i, i+1) (the grid_sample(align_corners=False)
+    reading of u / W), because PIL's resize maps the image extents onto each other.
+    """
+    return np.diag([sx, sy, 1.0]) @ np.asarray(K, dtype=np.float64)
+
+
+def stable_id(key: str) -> int:
+    """A non-negative int64 instance id from a string key (the same key gives the same id everywhere)."""
+    return int.from_bytes(hashlib.blake2b(key.encode(), digest_size=7).digest(), "big")
+
+
+@dataclass
+class WorldElement:
+    """A map element in global (city) coordinates, computed once per map."""
+    cls: int                 # 0 ped_crossing, 1 divider, 2 boundary
+    points: np.ndarray       # (P, 2) float64, global metres; a closed ring repeats its first point
+    closed: bool
+    instance_id: int
+
+
+def ring_key(coords: np.ndarray) -> str:
+    """A key of an oriented closed ring (P, 2) that does not depend on where it starts: its
+    lexicographically smallest vertex and the vertex after it, in cm."""
+    xy = np.round(coords[:-1, :2], 2)
+    i = min(range(len(xy)), key=lambda k: (xy[k, 0], xy[k, 1]))
+    a, b = xy[i], xy[(i + 1) % len(xy)]
+    return f"{a[0]:.2f},{a[1]:.2f};{b[0]:.2f},{b[1]:.2f}"
+
+
+def polygon_parts(geometry) -> list:
+    """The non-empty Polygons of a (Multi)Polygon or GeometryCollection."""
+    if geometry.is_empty:
+        return []
+    if geometry.geom_type == "Polygon":
+        return [geometry]
+    return [p for g in getattr(geometry, "geoms", []) for p in polygon_parts(g)]
+
+
+def valid_polygon(polygon):
+    """Repair a self-touching or bow-tie polygon (a few map polygons are invalid) into polygons."""
+    return polygon if polygon.is_valid else unary_union(polygon_parts(shapely.make_valid(polygon)))
+
+
+def merged(polygons: list) -> list:
+    """The polygons of the union, without exactly collinear vertices (simplify(0) is lossless)."""
+    return polygon_parts(unary_union([valid_polygon(p) for p in polygons]).simplify(0))
+
+
+def crossing_outlines(named_polygons: list[tuple[str, Polygon]]) -> list[WorldElement]:
+    """Pedestrian crossings: overlapping polygons merged (MapTR's unary_union), one closed
+    counter-clockwise exterior per merged polygon (StreamMapNet's orientation); holes are dropped.
+    The id comes from the smallest token among the merged polygons."""
+    if not named_polygons:
+        return []
+    names = [n for n, _ in named_polygons]
+    tree = shapely.STRtree([valid_polygon(p) for _, p in named_polygons])
+    out = []
+    for part in merged([p for _, p in named_polygons]):
+        members = tree.query(part, predicate="intersects")
+        key = min(names[i] for i in members)
+        ring = np.asarray(orient(part, sign=1.0).exterior.coords)[:, :2]
+        out.append(WorldElement(0, ring, True, stable_id(f"ped_crossing:{key}")))
+    return out
+
+
+def boundary_outlines(polygons: list[Polygon]) -> list[WorldElement]:
+    """Road boundaries: every ring of the union of the road polygons, exteriors clockwise and holes
+    counter-clockwise (the road lies on the right). The id comes from the ring's geometry."""
+    out = []
+    for part in merged(polygons):
+        part = orient(part, sign=-1.0)
+        for ring in [part.exterior, *part.interiors]:
+            coords = np.asarray(ring.coords)[:, :2]
+            out.append(WorldElement(2, coords, True, stable_id(f"boundary:{ring_key(coords)}")))
+    return out
+
+
+class WorldMap:
+    """All map elements of one map in global coordinates, with bounding boxes for a quick cut."""
+
+    def __init__(self, elements: list[WorldElement]):
+        self.elements = elements
+        self.boxes = np.array([[*e.points.min(0), *e.points.max(0)] for e in elements]).reshape(-1, 4)
+
+    def to_ego(self, ego2global: np.ndarray, roi: tuple[float, float]) -> list[MapElement]:
+        """The elements in the ego frame of `ego2global` (4, 4), clipped to the ROI (data.clip_elements).
+
+        The map is 2-D (design.md's BEV; StreamMapNet and MapTracker use coords_dim=2): points are
+        lifted to the ego's height, moved by the inverse pose, and their x, y kept.
+        """
+        reach = 0.5 * float(np.hypot(*roi)) + 1.0  # ROI half-diagonal: no element beyond it can reach the ROI
+        cx, cy = ego2global[0, 3], ego2global[1, 3]
+        b = self.boxes
+        near = np.nonzero((b[:, 0] <= cx + reach) & (b[:, 2] >= cx - reach)
+                          & (b[:, 1] <= cy + reach) & (b[:, 3] >= cy - reach))[0]
+        global2ego = np.linalg.inv(ego2global)
+        elements = []
+        for i in near:
+            e = self.elements[i]
+            xyz = np.column_stack([e.points, np.full(len(e.points), ego2global[2, 3])])
+            ego = xyz @ global2ego[:3, :3].T + global2ego[:3, 3]
+            elements.append(MapElement(e.cls, ego[:, :2], e.closed, e.instance_id))
+        return clip_elements(elements, roi)
+
+
+def make_frame(images, intrinsics, cam2ego, ego2global, scene, index, timestamp, elements) -> Frame:
+    """Assemble the schema of design.md from per-camera lists."""
+    return Frame(
+        images=torch.stack(images),                                            # (N_cam, 3, H, W)
+        intrinsics=torch.from_numpy(np.stack(intrinsics)),                     # (N_cam, 3, 3) float64
+        cam2ego=torch.from_numpy(np.stack(cam2ego)),                           # (N_cam, 4, 4) float64
+        ego2global=torch.from_numpy(np.asarray(ego2global, dtype=np.float64)),  # (4, 4)
+        scene=scene, frame=index, timestamp=float(timestamp), elements=elements)
+
+
+def print_summary(source) -> None:
+    """What a loader makes of a dataset: scenes, frames, and the first frame (the CLIs' output)."""
+    scenes = source.scenes()
+    print(f"{len(scenes)} scenes, {sum(n for _, n in scenes)} frames")
+    start = time.time()
+    frame = source.frame(scenes[0][0], 0)
+    counts = "/".join(str(sum(e.cls == c for e in frame.elements)) for c in range(3))
+    print(f"{frame.scene} frame 0 at {frame.timestamp:.3f} s: images {tuple(frame.images.shape)}, "
+          f"ped_crossing/divider/boundary elements {counts}, loaded in {time.time() - start:.2f} s")

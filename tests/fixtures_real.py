@@ -1,0 +1,413 @@
+"""Writers of tiny nuScenes and Argoverse 2 datasets in the real on-disk formats (loader tests).
+
+The values are made up; folder layout, file formats, table/column names, quaternion order (w first)
+and units (nuScenes µs, AV2 ns) are the real ones (shared/reference/real_data.md). Map elements are
+designed in the ego frame of the first frame (hand-checkable numbers) and written in global
+coordinates. Quaternions come from scipy's Rotation, independent of the loaders' own code.
+
+Each writer returns a description of what it wrote, for the tests' oracles. One camera per dataset
+shows a white square at the pixel where a landmark point projects, so a test can check that the
+loader's (resized) image and calibration agree.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+from scipy.spatial.transform import Rotation
+from shapely.geometry import LineString, MultiLineString
+
+# ------------------------------------------------------------------------------------------------
+# shared
+# ------------------------------------------------------------------------------------------------
+
+# camera z forward, x right, y down  ->  ego x forward, y left, z up
+CAM_AXES = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+def quat_wxyz(rotation: Rotation) -> list[float]:
+    x, y, z, w = rotation.as_quat()
+    return [float(w), float(x), float(y), float(z)]
+
+
+def yaw_rotation(yaw: float) -> Rotation:
+    return Rotation.from_euler("z", yaw)
+
+
+def camera_rotation(yaw: float) -> Rotation:
+    """A camera looking horizontally along ego direction `yaw` (cam -> ego)."""
+    return yaw_rotation(yaw) * Rotation.from_matrix(CAM_AXES)
+
+
+def to_global(ego_xy, yaw: float, position) -> np.ndarray:
+    """Points (P, 2) of an ego frame with pose (yaw, position) -> global (P, 2)."""
+    ego_xy = np.asarray(ego_xy, dtype=np.float64)
+    return ego_xy @ yaw_rotation(yaw).as_matrix()[:2, :2].T + np.asarray(position, dtype=np.float64)[:2]
+
+
+def project(point_global, ego_quat, ego_t, cam_quat, cam_t, K) -> tuple[float, float, float]:
+    """(u, v, depth) of a global point in a camera with the given raw poses (scipy, float64)."""
+    def inv_apply(q_wxyz, t, p):
+        w, x, y, z = q_wxyz
+        return Rotation.from_quat([x, y, z, w]).inv().apply(np.asarray(p) - np.asarray(t))
+    p_cam = inv_apply(cam_quat, cam_t, inv_apply(ego_quat, ego_t, point_global))
+    uvw = np.asarray(K) @ p_cam
+    return uvw[0] / uvw[2], uvw[1] / uvw[2], p_cam[2]
+
+
+def write_image(path: Path, size_wh: tuple[int, int], mark=None, shade: int = 40) -> None:
+    """A dark JPEG; `mark` = (u, v) draws a 7x7 white square around the pixel containing it."""
+    w, h = size_wh
+    pixels = np.full((h, w, 3), shade, dtype=np.uint8)
+    if mark is not None:
+        j, i = int(np.floor(mark[0])), int(np.floor(mark[1]))
+        pixels[max(i - 3, 0):i + 4, max(j - 3, 0):j + 4] = 255
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(pixels).save(path, quality=95)
+
+
+def matched_ids(frame, expected: dict, tol: float) -> dict:
+    """Check a loaded frame against expected elements; returns name -> instance id.
+
+    expected: name -> (class, shapely geometry in ego metres, clipped to the ROI). The loaded
+    elements of that class near the geometry must reproduce it within `tol` metres (Hausdorff) and
+    share one instance id.
+    """
+    ids = {}
+    for name, (cls, geom) in expected.items():
+        near = [e for e in frame.elements if e.cls == cls]
+        pieces = [e for e in near if LineString(e.points).hausdorff_distance(geom) < 1.0]
+        assert pieces, f"{name} missing in frame {frame.frame}"
+        assert MultiLineString([e.points for e in pieces]).hausdorff_distance(geom) < tol, name
+        assert len({e.instance_id for e in pieces}) == 1, f"pieces of {name} must share one id"
+        ids[name] = pieces[0].instance_id
+    return ids
+
+
+def token(*parts) -> str:
+    """A 32-hex nuScenes-style token."""
+    return hashlib.md5("/".join(map(str, parts)).encode()).hexdigest()
+
+
+# ------------------------------------------------------------------------------------------------
+# nuScenes
+# ------------------------------------------------------------------------------------------------
+
+NUSC_CAMERAS = {  # channel -> (viewing yaw, mounting translation)
+    "CAM_FRONT_LEFT": (np.deg2rad(55), (1.5, 0.5, 1.6)),
+    "CAM_FRONT": (0.0, (1.7, 0.0, 1.5)),
+    "CAM_FRONT_RIGHT": (np.deg2rad(-55), (1.5, -0.5, 1.6)),
+    "CAM_BACK_LEFT": (np.deg2rad(110), (1.0, 0.5, 1.6)),
+    "CAM_BACK": (np.pi, (0.0, 0.0, 1.6)),
+    "CAM_BACK_RIGHT": (np.deg2rad(-110), (1.0, -0.5, 1.6)),
+}
+NUSC_K = [[120.0, 0.0, 80.0], [0.0, 120.0, 45.0], [0.0, 0.0, 1.0]]
+NUSC_WH = (160, 90)
+MAP_KEYS = ("node", "line", "polygon", "drivable_area", "road_segment", "road_block", "lane", "ped_crossing",
+            "walkway", "stop_line", "carpark_area", "road_divider", "lane_divider", "traffic_light",
+            "lane_connector")
+
+# Map elements in the ego frame of the first scene's first frame (x forward, y left, metres).
+NUSC_DIVIDERS = {
+    "lane_divider": [(-10.0, 5.0), (0.0, 5.0), (10.0, 5.5), (40.0, 5.5)],   # leaves the ROI at x = 30
+    "road_divider": [(-20.0, -3.0), (20.0, -3.0)],
+}
+NUSC_CROSSINGS = {  # two overlapping polygons: one merged crossing [8, 14] x [-12, -6]
+    "pc-b": [(8.0, -12.0), (12.0, -12.0), (12.0, -6.0), (8.0, -6.0)],
+    "pc-a": [(11.0, -12.0), (14.0, -12.0), (14.0, -6.0), (11.0, -6.0)],
+}
+NUSC_CROSSING_UNION = [(8.0, -12.0), (14.0, -12.0), (14.0, -6.0), (8.0, -6.0)]
+NUSC_ROADS = {  # road_segment and lane rectangles; their union's outline is NUSC_ROAD_OUTLINE
+    ("road_segment", "rs-0"): [(-25.0, -10.0), (-15.0, -10.0), (-15.0, 10.0), (-25.0, 10.0)],
+    ("lane", "la-0"): [(-20.0, -4.0), (-10.0, -4.0), (-10.0, 4.0), (-20.0, 4.0)],
+    ("road_segment", "rs-far"): [(500.0, 500.0), (510.0, 500.0), (510.0, 510.0), (500.0, 510.0)],
+}
+NUSC_ROAD_OUTLINE = [(-25.0, -10.0), (-15.0, -10.0), (-15.0, -4.0), (-10.0, -4.0), (-10.0, 4.0),
+                     (-15.0, 4.0), (-15.0, 10.0), (-25.0, 10.0)]
+NUSC_SCENES = {"scene-0061": 3, "scene-0103": 2}   # one mini_train and one mini_val scene
+
+
+@dataclass
+class NuscFixture:
+    dataroot: Path
+    version: str
+    location: str
+    yaw0: float                       # ego pose of the first frame of the first scene
+    position0: np.ndarray             # (3,)
+    landmark: np.ndarray              # (3,) global point marked in CAM_FRONT of every key frame
+    frames: dict[str, list[dict]] = field(default_factory=dict)  # scene -> [{"sample", "timestamp"}]
+
+
+def write_nuscenes(root: Path, version: str = "v1.0-mini", location: str = "singapore-onenorth",
+                   reverse_map_records: bool = False) -> NuscFixture:
+    """A nuScenes version folder with two scenes of one log, six cameras, and a map expansion.
+
+    reverse_map_records: write every map layer in reverse order and start every polygon at another
+    vertex (the same map, stored differently), to check that instance ids do not depend on it.
+    """
+    root = Path(root)
+    yaw0, position0 = 0.5, np.array([1000.0, 2000.0, 0.0])
+    fx = NuscFixture(root, version, location, yaw0, position0,
+                     landmark=np.array([*to_global([(12.0, 1.0)], yaw0, position0)[0], 0.0]))
+    t: dict[str, list] = {k: [] for k in ("scene", "sample", "sample_data", "calibrated_sensor", "sensor",
+                                          "ego_pose", "log", "map", "category", "attribute", "visibility",
+                                          "instance", "sample_annotation")}
+    log = token("log")
+    t["log"].append({"token": log, "logfile": "n000-fixture", "vehicle": "n000",
+                     "date_captured": "2018-07-24", "location": location})
+    t["map"].append({"token": token("map"), "log_tokens": [log], "category": "semantic_prior",
+                     "filename": "maps/fixture.png"})
+    calib = {}
+    for ch, (yaw, trans) in [*NUSC_CAMERAS.items(), ("LIDAR_TOP", (0.0, (0.9, 0.0, 1.8)))]:
+        modality = "lidar" if ch == "LIDAR_TOP" else "camera"
+        t["sensor"].append({"token": token("sensor", ch), "channel": ch, "modality": modality})
+        rot = camera_rotation(yaw) if modality == "camera" else yaw_rotation(0.0)
+        calib[ch] = {"token": token("calib", ch), "sensor_token": token("sensor", ch),
+                     "translation": list(trans), "rotation": quat_wxyz(rot),
+                     "camera_intrinsic": NUSC_K if modality == "camera" else []}
+        t["calibrated_sensor"].append(calib[ch])
+
+    time_us = 1532402927000000
+    for s_idx, (name, n) in enumerate(NUSC_SCENES.items()):
+        samples = [token("sample", name, k) for k in range(n)]
+        fx.frames[name] = []
+        for k in range(n):
+            # scene 0 drives forward 3 m per frame and turns slightly; scene 1 starts 100 m away
+            yaw = yaw0 + 0.02 * k + 0.3 * s_idx
+            pos = position0 + np.array([3.0 * k * np.cos(yaw0) + 100.0 * s_idx, 3.0 * k * np.sin(yaw0), 0.0])
+            time_us += 500000
+            t["sample"].append({"token": samples[k], "timestamp": time_us,
+                                "scene_token": token("scene", name), "prev": samples[k - 1] if k else "",
+                                "next": samples[k + 1] if k + 1 < n else ""})
+            fx.frames[name].append({"sample": samples[k], "timestamp": time_us})
+            for c_idx, ch in enumerate(["LIDAR_TOP", *NUSC_CAMERAS]):
+                # each sensor fires a little later and sees the ego slightly moved: its own ego_pose
+                dt = 0 if ch == "LIDAR_TOP" else 5000 * (c_idx + 1)
+                ego_yaw, ego_pos = yaw + 2e-3 * c_idx, pos + np.array([0.05 * c_idx, -0.02 * c_idx, 0.0])
+                ep = {"token": token("ego", name, k, ch), "timestamp": time_us + dt,
+                      "rotation": quat_wxyz(yaw_rotation(ego_yaw)), "translation": ego_pos.tolist()}
+                t["ego_pose"].append(ep)
+                folder = "LIDAR_TOP" if ch == "LIDAR_TOP" else ch
+                ext = "pcd.bin" if ch == "LIDAR_TOP" else "jpg"
+                filename = f"samples/{folder}/n000-fixture__{ch}__{time_us + dt}.{ext}"
+                sd = {"token": token("sd", name, k, ch), "sample_token": samples[k],
+                      "ego_pose_token": ep["token"], "calibrated_sensor_token": calib[ch]["token"],
+                      "filename": filename, "fileformat": ext.split(".")[-1],
+                      "width": NUSC_WH[0] if ext == "jpg" else 0, "height": NUSC_WH[1] if ext == "jpg" else 0,
+                      "timestamp": time_us + dt,
+                      "is_key_frame": True, "prev": "", "next": ""}
+                t["sample_data"].append(sd)
+                if ext == "jpg":
+                    mark = None
+                    if ch == "CAM_FRONT":
+                        u, v, depth = project(fx.landmark, ep["rotation"], ep["translation"],
+                                              calib[ch]["rotation"], calib[ch]["translation"], NUSC_K)
+                        mark = (u, v) if depth > 0 and 0 <= u < NUSC_WH[0] and 0 <= v < NUSC_WH[1] else None
+                    write_image(root / filename, NUSC_WH, mark)
+                    # a non-key-frame sweep between key frames, which the loader must not use
+                    sweep = dict(sd, token=token("sweep", name, k, ch), is_key_frame=False,
+                                 timestamp=time_us + dt + 250000,
+                                 filename=f"sweeps/{ch}/n000-fixture__{ch}__{time_us + dt + 250000}.jpg")
+                    t["sample_data"].append(sweep)
+                    write_image(root / sweep["filename"], NUSC_WH, shade=200)
+        t["scene"].append({"token": token("scene", name), "name": name, "description": "fixture",
+                           "log_token": log, "nbr_samples": n, "first_sample_token": samples[0],
+                           "last_sample_token": samples[-1]})
+    # real tables are not sorted by time; make sure the loader follows the prev/next chain
+    t["sample"].reverse()
+    t["sample_data"].reverse()
+    (root / version).mkdir(parents=True, exist_ok=True)
+    for name, records in t.items():
+        (root / version / f"{name}.json").write_text(json.dumps(records, indent=1))
+    (root / "maps").mkdir(exist_ok=True)
+    Image.fromarray(np.zeros((4, 4), dtype=np.uint8)).save(root / "maps" / "fixture.png")
+    write_map_expansion(root / "maps" / "expansion" / f"{location}.json", yaw0, position0,
+                        reverse_map_records)
+    return fx
+
+
+def write_map_expansion(path: Path, yaw0: float, position0, reverse: bool) -> None:
+    """A map expansion v1.3 JSON with every layer key, from the ego-frame designs above."""
+    m = {k: [] for k in MAP_KEYS}
+    m.update({"version": "1.3", "canvas_edge": [3000.0, 2200.0], "arcline_path_3": {}, "connectivity": {}})
+
+    def nodes(name, ego_points):
+        toks = []
+        for i, (x, y) in enumerate(to_global(ego_points, yaw0, position0)):
+            toks.append(token("node", name, i))
+            m["node"].append({"token": toks[-1], "x": float(x), "y": float(y)})
+        return toks
+
+    def polygon(name, ego_points):
+        toks = nodes(name, ego_points)
+        if reverse:
+            toks = toks[1:] + toks[:1]
+        m["polygon"].append({"token": token("poly", name), "exterior_node_tokens": toks, "holes": []})
+        return token("poly", name)
+
+    for layer, pts in NUSC_DIVIDERS.items():
+        m["line"].append({"token": token("line", layer), "node_tokens": nodes(layer, pts)})
+        record = {"token": token(layer), "line_token": token("line", layer)}
+        extra = {"road_segment_token": ""} if layer == "road_divider" else {"lane_divider_segments": []}
+        record.update(extra)
+        m[layer].append(record)
+    for name, pts in NUSC_CROSSINGS.items():
+        m["ped_crossing"].append({"token": name, "polygon_token": polygon(name, pts),
+                                  "road_segment_token": ""})
+    for (layer, name), pts in NUSC_ROADS.items():
+        record = {"token": name, "polygon_token": polygon(name, pts)}
+        if layer == "lane":
+            record.update(lane_type="CAR", from_edge_line_token="", to_edge_line_token="",
+                          left_lane_divider_segments=[], right_lane_divider_segments=[])
+        else:
+            record.update(is_intersection=False, drivable_area_token="")
+        m[layer].append(record)
+    if reverse:
+        for k in MAP_KEYS:
+            m[k].reverse()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(m))
+
+
+# ------------------------------------------------------------------------------------------------
+# Argoverse 2
+# ------------------------------------------------------------------------------------------------
+
+AV2_CAMERAS = {  # ring camera -> viewing yaw
+    "ring_front_center": 0.0, "ring_front_left": np.deg2rad(45), "ring_front_right": np.deg2rad(-45),
+    "ring_rear_left": np.deg2rad(153), "ring_rear_right": np.deg2rad(-153),
+    "ring_side_left": np.deg2rad(99), "ring_side_right": np.deg2rad(-99),
+}
+AV2_SIZE_WH = {c: ((60, 80) if c == "ring_front_center" else (80, 60)) for c in AV2_CAMERAS}  # portrait front
+AV2_SPEED = 5.0          # m/s along the first frame's x axis
+AV2_SWEEPS = 10          # 10 Hz LiDAR sweeps: 1 s of driving
+AV2_CAM_OFFSET_NS = 3_000_000  # ring images 3 ms after each 20 Hz tick
+
+# Lane segments in the first frame's ego coordinates: (id, x range, (right y, left y), intersection,
+# left neighbour, right neighbour, successors).
+AV2_LANES = [
+    (101, (-20.0, 10.0), (-5.25, -1.75), False, 102, None, [201]),
+    (102, (-20.0, 10.0), (-1.75, 1.75), False, 103, 101, [202]),
+    (103, (-20.0, 10.0), (1.75, 5.25), False, None, 102, []),
+    (201, (10.0, 40.0), (-5.25, -1.75), False, 202, None, []),
+    (202, (10.0, 40.0), (-1.75, 1.75), False, None, 201, []),
+    (301, (-5.0, 5.0), (8.0, 11.0), True, 302, None, []),       # in an intersection: no divider
+    (302, (-5.0, 5.0), (11.0, 14.0), True, None, 301, []),
+]
+# Expected dividers: (101, 102) chained with (201, 202) along y = -1.75 from x = -20 to 40, and
+# (102, 103) along y = 1.75 from x = -20 to 10.
+AV2_CROSSING = {"edge1": [(12.0, -6.0), (12.0, 6.0)], "edge2": [(15.0, -6.0), (15.0, 6.0)]}
+AV2_AREAS = [[(-25.0, -7.0), (25.0, -7.0), (25.0, 7.0), (-25.0, 7.0)],
+             [(-5.0, 5.0), (5.0, 5.0), (5.0, 12.0), (-5.0, 12.0)]]
+AV2_AREA_OUTLINE = [(-25.0, -7.0), (25.0, -7.0), (25.0, 7.0), (5.0, 7.0), (5.0, 12.0), (-5.0, 12.0),
+                    (-5.0, 7.0), (-25.0, 7.0)]
+
+
+@dataclass
+class AV2Fixture:
+    log_dir: Path
+    yaw0: float
+    position0: np.ndarray                 # (3,)
+    lidar_ns: list[int]                   # every sweep's timestamp
+    landmark: np.ndarray                  # (3,) city point marked in ring_front_center
+
+
+def write_av2_log(root: Path, subset: str, log_id: str,
+                  drop_image: tuple[str, int] | None = None) -> AV2Fixture:
+    """One sensor-dataset log folder `<root>/<subset>/<log_id>/` with poses, calibration, LiDAR
+    sweep files, seven ring cameras at 20 Hz and a log map. `drop_image` = (camera, sweep index)
+    leaves out the images of that camera near that sweep."""
+    import pyarrow as pa
+    import pyarrow.feather
+
+    log_dir = Path(root) / subset / log_id
+    yaw0, position0 = -0.6, np.array([5000.0, 2300.0, 70.0])
+    t0 = 315_969_904_000_000_000 + int(token(log_id), 16) % 1000 * 1_000_000_000  # logs start apart
+    lidar_ns = [t0 + k * 100_000_000 for k in range(AV2_SWEEPS)]
+    fx = AV2Fixture(log_dir, yaw0, position0, lidar_ns,
+                    landmark=np.array([*to_global([(15.0, 0.5)], yaw0, position0)[0], 70.0]))
+
+    def pose_at(ns):
+        s = (ns - t0) / 1e9
+        yaw = yaw0 + 0.01 * s
+        pos = position0 + AV2_SPEED * s * np.array([np.cos(yaw0), np.sin(yaw0), 0.0])
+        return quat_wxyz(yaw_rotation(yaw)), pos
+
+    # poses at the sweeps and, as in the real files, at other times too
+    stamps = sorted(set(lidar_ns) | {t0 + k * 25_000_000 for k in range(4 * AV2_SWEEPS)})
+    rows = [pose_at(ns) for ns in stamps]
+    write_feather(log_dir / "city_SE3_egovehicle.feather", {
+        "timestamp_ns": pa.array(stamps, pa.int64()),
+        **{c: [q[i] for q, _ in rows] for i, c in enumerate(("qw", "qx", "qy", "qz"))},
+        **{c: [p[i] for _, p in rows] for i, c in enumerate(("tx_m", "ty_m", "tz_m"))}})
+
+    sensors = {c: (camera_rotation(yaw), (1.6, 0.0, 1.4)) for c, yaw in AV2_CAMERAS.items()}
+    sensors["up_lidar"] = (yaw_rotation(0.0), (1.35, 0.0, 1.9))
+    quats = {n: quat_wxyz(r) for n, (r, _) in sensors.items()}
+    write_feather(log_dir / "calibration" / "egovehicle_SE3_sensor.feather", {
+        "sensor_name": list(sensors),
+        **{c: [quats[n][i] for n in sensors] for i, c in enumerate(("qw", "qx", "qy", "qz"))},
+        **{c: [sensors[n][1][i] for n in sensors] for i, c in enumerate(("tx_m", "ty_m", "tz_m"))}})
+    cams = list(AV2_CAMERAS)
+    write_feather(log_dir / "calibration" / "intrinsics.feather", {
+        "sensor_name": cams, "fx_px": [50.0] * 7, "fy_px": [52.0] * 7,
+        "cx_px": [AV2_SIZE_WH[c][0] / 2 + 0.3 for c in cams],
+        "cy_px": [AV2_SIZE_WH[c][1] / 2 - 0.2 for c in cams],
+        "k1": [0.0] * 7, "k2": [0.0] * 7, "k3": [0.0] * 7,
+        "height_px": pa.array([AV2_SIZE_WH[c][1] for c in cams], pa.uint16()),
+        "width_px": pa.array([AV2_SIZE_WH[c][0] for c in cams], pa.uint16())})
+
+    for ns in lidar_ns:
+        write_feather(log_dir / "sensors" / "lidar" / f"{ns}.feather",
+                      {"x": [1.0], "y": [0.0], "z": [0.0], "intensity": pa.array([7], pa.uint8())})
+    for k in range(2 * AV2_SWEEPS):  # 20 Hz cameras
+        ns = t0 + k * 50_000_000 + AV2_CAM_OFFSET_NS
+        for cam in cams:
+            if drop_image is not None and drop_image[0] == cam and k // 2 == drop_image[1]:
+                continue
+            mark = None
+            if cam == "ring_front_center":
+                K = [[50.0, 0.0, AV2_SIZE_WH[cam][0] / 2 + 0.3], [0.0, 52.0, AV2_SIZE_WH[cam][1] / 2 - 0.2],
+                     [0.0, 0.0, 1.0]]
+                # the images are 3 ms off the sweep; the loader's frames use the sweep's pose, so
+                # the mark is drawn from that pose (the ego moves 1.5 cm in 3 ms)
+                q, pos = pose_at(lidar_ns[k // 2])
+                u, v, depth = project(fx.landmark, q, pos, quats[cam], sensors[cam][1], K)
+                mark = (u, v) if depth > 0 else None
+            write_image(log_dir / "sensors" / "cameras" / cam / f"{ns}.jpg", AV2_SIZE_WH[cam], mark)
+
+    write_av2_map(log_dir / "map" / f"log_map_archive_{log_id}____PIT_city_31785.json", yaw0, position0)
+    return fx
+
+
+def write_feather(path: Path, columns: dict) -> None:
+    """A Feather V2 file (LZ4, pyarrow's default) like AV2's."""
+    import pyarrow as pa
+    import pyarrow.feather
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pyarrow.feather.write_feather(pa.table(columns), str(path))
+
+
+def write_av2_map(path: Path, yaw0: float, position0) -> None:
+    """A log map JSON (lane_segments, pedestrian_crossings, drivable_areas) from the designs above."""
+    def pts(ego_points, z=70.3):
+        return [{"x": round(float(x), 2), "y": round(float(y), 2), "z": z}
+                for x, y in to_global(ego_points, yaw0, position0)]
+
+    lanes = {}
+    for lane_id, (x0, x1), (yr, yl), inter, left, right, succ in AV2_LANES:
+        lanes[str(lane_id)] = {
+            "id": lane_id, "is_intersection": inter, "lane_type": "VEHICLE",
+            "left_lane_boundary": pts([(x0, yl), (x1, yl)]), "left_lane_mark_type": "DASHED_WHITE",
+            "right_lane_boundary": pts([(x0, yr), (x1, yr)]), "right_lane_mark_type": "SOLID_WHITE",
+            "successors": succ, "predecessors": [], "right_neighbor_id": right, "left_neighbor_id": left}
+    crossing = {"id": 7001, "edge1": pts(AV2_CROSSING["edge1"]), "edge2": pts(AV2_CROSSING["edge2"])}
+    areas = {str(8001 + i): {"id": 8001 + i, "area_boundary": pts(a)} for i, a in enumerate(AV2_AREAS)}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"pedestrian_crossings": {"7001": crossing}, "lane_segments": lanes,
+                                "drivable_areas": areas}))

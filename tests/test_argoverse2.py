@@ -1,0 +1,279 @@
+"""Argoverse 2 loader on tiny logs written in the real format (tests/fixtures_real.py).
+
+Oracles: poses and projections are recomputed here from the raw feather rows with scipy's
+Rotation (not the loader's quaternion code); the expected map geometry is hand-designed in the first
+frame (including which lane boundaries are dividers) and clipped with shapely.
+"""
+import json
+import shutil
+
+import numpy as np
+import pyarrow.feather
+import pytest
+import torch
+from fixtures_real import (
+    AV2_AREA_OUTLINE,
+    AV2_CROSSING,
+    AV2_SIZE_WH,
+    matched_ids,
+    to_global,
+    write_av2_log,
+    write_feather,
+)
+from scipy.spatial.transform import Rotation
+from shapely.geometry import LineString, Polygon, box
+
+import argoverse2
+import realdata
+from data import ego2img
+
+torch.set_num_threads(1)
+IMAGE_HW = (48, 64)
+ROI = (60.0, 30.0)
+LOG = "00000000-0000-4000-8000-000000000001"   # made-up ids of fixture logs
+LOG2 = "00000000-0000-4000-8000-000000000002"
+EXCLUDED = "75e8adad-0000-4000-8000-000000000000"  # made up, but starts like a map-change log
+
+
+@pytest.fixture
+def fx(tmp_path):
+    return write_av2_log(tmp_path / "av2", "val", LOG)
+
+
+def source(fx, subset="val", **kw):
+    return argoverse2.make_source(fx.log_dir.parent.parent, subset, image_size=IMAGE_HW, **kw)
+
+
+def rows(path):
+    return pyarrow.feather.read_table(path).to_pydict()
+
+
+def scipy_pose(row, i):
+    """(Rotation, translation) of row i of a feather table with qw..qz, tx_m..tz_m (raw values)."""
+    q = [row[c][i] for c in ("qx", "qy", "qz", "qw")]
+    return Rotation.from_quat(q), np.array([row[c][i] for c in ("tx_m", "ty_m", "tz_m")])
+
+
+def raw_ego_pose(fx, timestamp_ns):
+    poses = rows(fx.log_dir / "city_SE3_egovehicle.feather")
+    return scipy_pose(poses, poses["timestamp_ns"].index(timestamp_ns))
+
+
+def expected_elements(fx, ego_pose):
+    """name -> (class, expected geometry in this frame's ego coordinates clipped to the ROI)."""
+    rot, t = ego_pose
+    roi = box(-ROI[0] / 2, -ROI[1] / 2, ROI[0] / 2, ROI[1] / 2)
+
+    def ego(points):  # first-frame design -> city -> this ego frame (the map has z = 70.3)
+        g = np.column_stack([to_global(points, fx.yaw0, fx.position0), np.full(len(points), 70.3)])
+        return LineString(rot.inv().apply(g - t)[:, :2]).intersection(roi)
+
+    e1, e2 = AV2_CROSSING["edge1"], AV2_CROSSING["edge2"]
+    return {
+        "divider 101|102 + 201|202": (1, ego([(-20.0, -1.75), (40.0, -1.75)])),
+        "divider 102|103": (1, ego([(-20.0, 1.75), (10.0, 1.75)])),
+        "crossing": (0, ego([*e1, e2[1], e2[0], e1[0]])),
+        "boundary": (2, ego(AV2_AREA_OUTLINE + AV2_AREA_OUTLINE[:1])),
+    }
+
+
+def test_map_elements_appear_at_expected_ego_coordinates_with_ids_persisting(fx):
+    src = source(fx)
+    assert src.scenes() == [(LOG, 3)]   # 10 sweeps, every 4th
+    ids = []
+    for k in range(3):
+        frame = src.frame(LOG, k)
+        expected = expected_elements(fx, raw_ego_pose(fx, fx.lidar_ns[4 * k]))
+        ids.append(matched_ids(frame, expected, tol=0.02))
+        # intersection lanes 301/302 have neighbours but give no divider; outer lane edges neither
+        assert len(frame.elements) == len(expected)
+        assert [e.closed for e in frame.elements if e.cls != 1] == [True, True]
+    assert ids[0] == ids[1] == ids[2]
+    assert len(set(ids[0].values())) == len(ids[0])
+
+
+def test_first_frame_matches_hand_computed_ego_geometry(fx):
+    frame = source(fx).frame(LOG, 0)
+    by_cls = {c: [e for e in frame.elements if e.cls == c] for c in range(3)}
+    crossing, = by_cls[0]
+    square = Polygon([(12, -6), (15, -6), (15, 6), (12, 6)])
+    assert Polygon(crossing.points).symmetric_difference(square).area < 0.2  # 1 cm x 36 m
+    assert Polygon(crossing.points).exterior.is_ccw
+    boundary, = by_cls[2]
+    assert Polygon(boundary.points).symmetric_difference(Polygon(AV2_AREA_OUTLINE)).area < 1.0  # 1 cm x 100 m
+    assert not Polygon(boundary.points).exterior.is_ccw
+    ys = sorted(float(e.points[:, 1].mean()) for e in by_cls[1])
+    assert np.allclose(ys, [-1.75, 1.75], atol=0.02)
+    chained = next(e for e in by_cls[1] if e.points[:, 1].mean() < 0)
+    assert np.allclose(sorted(chained.points[[0, -1], 0]), [-20.0, 30.0], atol=0.02)  # 2 pieces, cut at 30
+
+
+def test_projection_matches_independent_computation(fx):
+    src = source(fx)
+    calib = rows(fx.log_dir / "calibration" / "egovehicle_SE3_sensor.feather")
+    intr = rows(fx.log_dir / "calibration" / "intrinsics.feather")
+    corners = to_global(AV2_AREA_OUTLINE, fx.yaw0, fx.position0)
+    points = [fx.landmark] + [np.array([*p, 70.3]) for p in corners]
+    checked = 0
+    for k in range(3):
+        frame = src.frame(LOG, k)
+        rot_e, t_e = raw_ego_pose(fx, fx.lidar_ns[4 * k])
+        P = ego2img(frame.intrinsics, frame.cam2ego).numpy()
+        global2ego = np.linalg.inv(frame.ego2global.numpy())
+        for c, cam in enumerate(argoverse2.RING_CAMERAS):
+            rot_c, t_c = scipy_pose(calib, calib["sensor_name"].index(cam))
+            i = intr["sensor_name"].index(cam)
+            sx, sy = IMAGE_HW[1] / intr["width_px"][i], IMAGE_HW[0] / intr["height_px"][i]
+            for g in points:
+                p_cam = rot_c.inv().apply(rot_e.inv().apply(g - t_e) - t_c)
+                if p_cam[2] <= 0.1:
+                    continue
+                u = (intr["fx_px"][i] * p_cam[0] / p_cam[2] + intr["cx_px"][i]) * sx
+                v = (intr["fy_px"][i] * p_cam[1] / p_cam[2] + intr["cy_px"][i]) * sy
+                q = P[c] @ global2ego @ np.append(g, 1.0)
+                assert np.allclose(q[:2] / q[2], [u, v], atol=1e-6), (k, cam)
+                checked += 1
+        # the landmark's square in the resized (portrait -> landscape) front image
+        c = argoverse2.RING_CAMERAS.index("ring_front_center")
+        q = P[c] @ global2ego @ np.append(fx.landmark, 1.0)
+        r, cols = np.nonzero(frame.images[c].mean(0).numpy() > 0.6)
+        assert len(r) > 0
+        assert abs(cols.mean() + 0.5 - q[0] / q[2]) < 1.0 and abs(r.mean() + 0.5 - q[1] / q[2]) < 1.0
+    assert checked >= 20
+
+
+def test_frames_in_time_order_and_subsampled(fx, tmp_path, capsys):
+    frames = [source(fx).frame(LOG, k) for k in range(3)]
+    assert [f.timestamp for f in frames] == [fx.lidar_ns[i] / 1e9 for i in (0, 4, 8)]
+    assert [f.frame for f in frames] == [0, 1, 2]
+    assert frames[0].images.shape == (7, 3, *IMAGE_HW)
+    assert source(fx, interval=1).scenes() == [(LOG, 10)]
+    # a sweep that lacks a ring image is not a frame, and the loader says so
+    fx2 = write_av2_log(tmp_path / "dropped", "val", LOG, drop_image=("ring_side_left", 1))
+    src = source(fx2)
+    assert "1 of 10 sweeps lack a ring image" in capsys.readouterr().out
+    assert [src.frame(LOG, k).timestamp for k in range(3)] == [fx2.lidar_ns[i] / 1e9 for i in (0, 5, 9)]
+
+
+def test_excluded_logs_and_geo_split(tmp_path, capsys):
+    root = tmp_path / "av2"
+    for subset, log in (("val", LOG), ("train", LOG2), ("val", EXCLUDED)):
+        write_av2_log(root, subset, log)
+    src = argoverse2.make_source(root, "val", image_size=IMAGE_HW)
+    assert src.scenes() == [(LOG, 3)]
+    assert "left out 1 logs with known map changes" in capsys.readouterr().out
+    split_dir = tmp_path / "splits"
+    split_dir.mkdir()
+    shutil.copy(realdata.SPLIT_DIR / argoverse2.EXCLUDE_FILE, split_dir)
+    placeholders = [f"placeholder-{i:04d}" for i in range(746)]  # not real log ids
+    (split_dir / "av2_geo_train.txt").write_text("\n".join([LOG2, EXCLUDED, *placeholders, LOG]))
+    src = argoverse2.make_source(root, "train", split="geo", image_size=IMAGE_HW, split_dir=split_dir)
+    assert src.scenes() == [(LOG2, 3), (LOG, 3)]   # from train/ and val/, in the list's order
+    out = capsys.readouterr().out
+    assert "3 of the 749 logs of av2_geo_train.txt" in out and "left out 1 logs" in out
+
+
+def test_vendored_exclusion_list():
+    entries = argoverse2.read_exclusions()
+    assert entries == ["75e8adad", "54bc6dbc", "af170aac", "6e106cf8", "01bb304d", "453e5558"]
+
+
+@pytest.mark.parametrize("name", ["av2_geo_train", "av2_geo_val"])
+def test_geo_split_file_is_vendored_with_its_count_or_says_where_to_get_it(name):
+    if (realdata.SPLIT_DIR / f"{name}.txt").exists():
+        assert len(realdata.read_split(name)) == {"av2_geo_train": 749, "av2_geo_val": 149}[name]
+    else:
+        with pytest.raises(FileNotFoundError, match=f"StreamMapNet.*{name.replace('geo_', '')}_split.txt"):
+            realdata.read_split(name)
+
+
+# --- bad input --------------------------------------------------------------------------------------
+
+def test_missing_dataroot_and_subset(tmp_path, fx):
+    with pytest.raises(FileNotFoundError, match=f"{tmp_path / 'nope'}: Argoverse 2 dataroot not found"):
+        argoverse2.make_source(tmp_path / "nope", "val")
+    with pytest.raises(FileNotFoundError, match="no train folder"):
+        source(fx, "train")
+
+
+def test_missing_malformed_and_incomplete_feather(fx):
+    path = fx.log_dir / "city_SE3_egovehicle.feather"
+    good = rows(path)
+    path.unlink()
+    with pytest.raises(FileNotFoundError, match=f"{path}: file not found"):
+        source(fx)
+    path.write_bytes(b"ARROW1 but not really")
+    with pytest.raises(ValueError, match=f"{path}: not a readable feather file"):
+        source(fx)
+    write_feather(path, {k: v for k, v in good.items() if k != "qw"})
+    with pytest.raises(ValueError, match=rf"{path}: feather file lacks the columns \['qw'\]"):
+        source(fx)
+    keep = [i for i, ts in enumerate(good["timestamp_ns"]) if ts != fx.lidar_ns[4]]
+    write_feather(path, {k: [v[i] for i in keep] for k, v in good.items()})
+    with pytest.raises(ValueError, match=f"{path}: no pose at LiDAR timestamp {fx.lidar_ns[4]}"):
+        source(fx)
+
+
+def test_missing_calibration_row(fx):
+    path = fx.log_dir / "calibration" / "intrinsics.feather"
+    good = rows(path)
+    write_feather(path, {k: v[1:] for k, v in good.items()})
+    with pytest.raises(ValueError, match=f"{path}: no row for sensor 'ring_front_center'"):
+        source(fx)
+
+
+def test_missing_or_malformed_map(fx):
+    path, = (fx.log_dir / "map").glob("log_map_archive_*.json")
+    good = json.loads(path.read_text())
+    path.write_text('{"lane_segments": ')
+    with pytest.raises(ValueError, match=f"{path}: malformed JSON"):
+        source(fx)
+    path.write_text(json.dumps({k: v for k, v in good.items() if k != "drivable_areas"}))
+    with pytest.raises(ValueError, match=f"{path}: a log map must be a JSON object with the dicts"):
+        source(fx)
+    lane = good["lane_segments"]["101"]
+    del lane["left_neighbor_id"]
+    path.write_text(json.dumps(good))
+    with pytest.raises(ValueError, match=r"lane_segments\[101\]: record 101 lacks field 'left_neighbor_id'"):
+        source(fx)
+    path.unlink()
+    with pytest.raises(FileNotFoundError, match=f"{fx.log_dir / 'map'}: expected one log_map_archive"):
+        source(fx)
+
+
+def test_missing_camera_folder(fx):
+    folder = fx.log_dir / "sensors" / "cameras" / "ring_rear_left"
+    shutil.rmtree(folder)
+    with pytest.raises(FileNotFoundError, match=f"{folder}: folder not found"):
+        source(fx)
+
+
+def test_missing_unreadable_or_resized_image(fx):
+    src = source(fx)
+    path = min((fx.log_dir / "sensors" / "cameras" / "ring_rear_right").glob("*.jpg"))  # frame 0's image
+    path.unlink()
+    with pytest.raises(FileNotFoundError, match=f"{path}: image not found"):
+        src.frame(LOG, 0)
+    path.write_bytes(b"\xff\xd8 truncated")
+    with pytest.raises(ValueError, match=f"{path}: unreadable image"):
+        src.frame(LOG, 0)
+    from PIL import Image
+    Image.new("RGB", (AV2_SIZE_WH["ring_rear_right"][0] * 2, AV2_SIZE_WH["ring_rear_right"][1])).save(path)
+    with pytest.raises(ValueError, match=f"{path}: image is 160x60, the dataset says 80x60"):
+        src.frame(LOG, 0)
+
+
+def test_bad_arguments(fx):
+    with pytest.raises(ValueError, match="interval must be a positive int"):
+        source(fx, interval=0)
+    with pytest.raises(ValueError, match="subset must be 'train' or 'val' for the geo split"):
+        source(fx, "test", split="geo")
+    with pytest.raises(ValueError, match="split must be 'original' or 'geo'"):
+        source(fx, split="newsplit")
+
+
+def test_cli_summarises_a_split(fx, capsys):
+    argoverse2.main(["--dataroot", str(fx.log_dir.parent.parent), "--subset", "val",
+                     "--image-size", *map(str, IMAGE_HW)])
+    out = capsys.readouterr().out
+    assert "1 scenes, 3 frames" in out and f"{LOG} frame 0" in out

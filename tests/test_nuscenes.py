@@ -1,0 +1,349 @@
+"""nuScenes loader on a tiny dataset written in the real format (tests/fixtures_real.py).
+
+Oracles: poses and projections are recomputed here from the raw JSON values with scipy's Rotation
+(not the loader's quaternion code); expected map geometry is hand-designed in the first frame and
+clipped with shapely (not data.clip_elements' own clipping).
+"""
+import importlib
+import json
+import sys
+
+import numpy as np
+import pytest
+import torch
+from fixtures_real import (
+    NUSC_CROSSING_UNION,
+    NUSC_DIVIDERS,
+    NUSC_ROAD_OUTLINE,
+    NUSC_SCENES,
+    NUSC_WH,
+    matched_ids,
+    to_global,
+    write_nuscenes,
+)
+from scipy.spatial.transform import Rotation
+from shapely.geometry import LineString, Polygon, box
+
+import nuscenes
+import realdata
+from data import ego2img
+
+torch.set_num_threads(1)
+IMAGE_HW = (45, 80)  # half the fixture's 90 x 160 images
+ROI = (60.0, 30.0)
+
+
+@pytest.fixture
+def fx(tmp_path):
+    return write_nuscenes(tmp_path / "nuscenes")
+
+
+def source(fx, subset="train", **kw):
+    return nuscenes.make_source(fx.dataroot, subset, version=fx.version, image_size=IMAGE_HW, **kw)
+
+
+def table(fx, name):
+    return json.loads((fx.dataroot / fx.version / f"{name}.json").read_text())
+
+
+def write_table(fx, name, records):
+    (fx.dataroot / fx.version / f"{name}.json").write_text(json.dumps(records))
+
+
+def raw_key_data(fx, sample_token):
+    """channel -> (sample_data, ego_pose, calibrated_sensor) records of a sample, from the raw JSON."""
+    poses = {r["token"]: r for r in table(fx, "ego_pose")}
+    calibs = {r["token"]: r for r in table(fx, "calibrated_sensor")}
+    channels = {r["token"]: r["channel"] for r in table(fx, "sensor")}
+    out = {}
+    for sd in table(fx, "sample_data"):
+        if sd["sample_token"] == sample_token and sd["is_key_frame"]:
+            calib = calibs[sd["calibrated_sensor_token"]]
+            out[channels[calib["sensor_token"]]] = (sd, poses[sd["ego_pose_token"]], calib)
+    return out
+
+
+def scipy_rot(q_wxyz):
+    w, x, y, z = q_wxyz
+    return Rotation.from_quat([x, y, z, w])
+
+
+def global_to_ego(points_xy, ego_pose):
+    """Independent oracle: (P, 2) global -> (P, 2) ego with the raw ego_pose record."""
+    p = np.column_stack([points_xy, np.zeros(len(points_xy))])
+    return scipy_rot(ego_pose["rotation"]).inv().apply(p - np.asarray(ego_pose["translation"]))[:, :2]
+
+
+def expected_elements(fx, ego_pose):
+    """name -> (class, closed, expected geometry in this frame's ego coordinates clipped to the ROI)."""
+    roi = box(-ROI[0] / 2, -ROI[1] / 2, ROI[0] / 2, ROI[1] / 2)
+    out = {}
+    for name, pts in NUSC_DIVIDERS.items():
+        g = to_global(pts, fx.yaw0, fx.position0)
+        out[name] = (1, LineString(global_to_ego(g, ego_pose)).intersection(roi))
+    for name, cls, pts in (("crossing", 0, NUSC_CROSSING_UNION), ("boundary", 2, NUSC_ROAD_OUTLINE)):
+        g = to_global(pts + pts[:1], fx.yaw0, fx.position0)
+        out[name] = (cls, LineString(global_to_ego(g, ego_pose)).intersection(roi))
+    return out
+
+
+def test_map_elements_appear_at_expected_ego_coordinates_with_ids_persisting(fx):
+    src = source(fx)
+    assert src.scenes() == [("scene-0061", 3)]  # only the mini_train scene of the fixture
+    ids = []
+    for k, raw in enumerate(fx.frames["scene-0061"]):
+        frame = src.frame("scene-0061", k)
+        ego_pose = raw_key_data(fx, raw["sample"])["LIDAR_TOP"][1]
+        expected = expected_elements(fx, ego_pose)
+        ids.append(matched_ids(frame, expected, tol=1e-6))
+        assert len(frame.elements) == len(expected)
+        closed = {e.cls: e.closed for e in frame.elements if e.cls != 1}
+        assert closed[0] is True and closed[2] is (k < 2)  # the cut boundary gives open pieces
+        assert all(e.points.dtype == np.float64 and e.points.shape[1] == 2 for e in frame.elements)
+    assert ids[0] == ids[1] == ids[2]
+    assert len(set(ids[0].values())) == len(ids[0])
+
+
+def test_first_frame_matches_hand_computed_ego_geometry(fx):
+    """At the first frame the map was designed in ego coordinates: compare with the raw numbers."""
+    frame = source(fx).frame("scene-0061", 0)
+    by_cls = {c: [e for e in frame.elements if e.cls == c] for c in range(3)}
+    crossing, = by_cls[0]
+    assert Polygon(crossing.points).symmetric_difference(Polygon(NUSC_CROSSING_UNION)).area < 1e-9
+    assert np.allclose(crossing.points[0], crossing.points[-1])
+    assert Polygon(crossing.points).exterior.is_ccw
+    boundary, = by_cls[2]
+    assert Polygon(boundary.points).symmetric_difference(Polygon(NUSC_ROAD_OUTLINE)).area < 1e-9
+    assert not Polygon(boundary.points).exterior.is_ccw  # road on the right
+    lane = next(e for e in by_cls[1] if np.isclose(e.points[0, 1], 5.0))
+    assert np.allclose(lane.points, [(-10, 5), (0, 5), (10, 5.5), (30, 5.5)], atol=1e-9)  # cut at x = 30
+
+
+def test_projection_matches_independent_computation(fx):
+    src = source(fx)
+    sx, sy = IMAGE_HW[1] / NUSC_WH[0], IMAGE_HW[0] / NUSC_WH[1]
+    corners = to_global(NUSC_CROSSING_UNION, fx.yaw0, fx.position0)
+    points = [fx.landmark] + [np.array([*p, 0.0]) for p in corners]
+    checked = 0
+    for k, raw in enumerate(fx.frames["scene-0061"]):
+        frame = src.frame("scene-0061", k)
+        data = raw_key_data(fx, raw["sample"])
+        P = ego2img(frame.intrinsics, frame.cam2ego).numpy()  # (6, 4, 4)
+        global2ego = np.linalg.inv(frame.ego2global.numpy())
+        for c, ch in enumerate(nuscenes.CAMERAS):
+            sd, ego_pose, calib = data[ch]
+            for g in points:
+                # oracle: global -> the camera's own ego pose -> camera -> pixel, then the resize
+                p_ego = scipy_rot(ego_pose["rotation"]).inv().apply(g - np.asarray(ego_pose["translation"]))
+                p_cam = scipy_rot(calib["rotation"]).inv().apply(p_ego - np.asarray(calib["translation"]))
+                if p_cam[2] <= 0.1:
+                    continue
+                uvw = np.asarray(calib["camera_intrinsic"]) @ p_cam
+                expect = np.array([uvw[0] / uvw[2] * sx, uvw[1] / uvw[2] * sy])
+                q = P[c] @ global2ego @ np.append(g, 1.0)
+                assert np.allclose(q[:2] / q[2], expect, atol=1e-6), (k, ch)
+                checked += 1
+        # the landmark's white square in the resized CAM_FRONT image is where the loader projects it
+        q = P[nuscenes.CAMERAS.index("CAM_FRONT")] @ global2ego @ np.append(fx.landmark, 1.0)
+        img = frame.images[nuscenes.CAMERAS.index("CAM_FRONT")].mean(0).numpy()
+        rows, cols = np.nonzero(img > 0.6)
+        assert len(rows) > 0
+        assert abs(cols.mean() + 0.5 - q[0] / q[2]) < 1.0 and abs(rows.mean() + 0.5 - q[1] / q[2]) < 1.0
+    assert checked >= 20
+
+
+def test_frames_in_time_order_from_key_frames(fx):
+    src = nuscenes.NuScenesSource(fx.dataroot, fx.version, list(NUSC_SCENES), image_size=IMAGE_HW)
+    assert src.scenes() == list(NUSC_SCENES.items())
+    for name, n in NUSC_SCENES.items():
+        frames = [src.frame(name, k) for k in range(n)]
+        assert [f.frame for f in frames] == list(range(n)) and {f.scene for f in frames} == {name}
+        assert [f.timestamp for f in frames] == [r["timestamp"] / 1e6 for r in fx.frames[name]]
+        assert all(a.timestamp < b.timestamp for a, b in zip(frames, frames[1:], strict=False))
+        for f in frames:  # key-frame images are dark; the non-key sweeps (shade 200) must not be used
+            assert f.images.shape == (6, 3, *IMAGE_HW) and f.images.dtype == torch.float32
+            assert f.images[nuscenes.CAMERAS.index("CAM_BACK")].max() < 0.3
+            assert f.intrinsics.dtype == f.cam2ego.dtype == f.ego2global.dtype == torch.float64
+
+
+def test_ids_do_not_depend_on_how_the_map_is_stored(fx, tmp_path):
+    fx2 = write_nuscenes(tmp_path / "reordered", reverse_map_records=True)
+    a, b = source(fx).frame("scene-0061", 1), source(fx2).frame("scene-0061", 1)
+    def ids(frame):  # element (class, lower-left corner) -> id
+        return {(e.cls, *np.round(e.points.min(0), 6)): e.instance_id for e in frame.elements}
+    assert ids(a) == ids(b) and len(ids(a)) == 4
+
+
+def test_roi_100x50_keeps_the_whole_lane_divider(fx):
+    frame = source(fx, roi=(100.0, 50.0)).frame("scene-0061", 0)
+    lane = next(e for e in frame.elements if e.cls == 1 and np.isclose(e.points[0, 1], 5.0))
+    assert np.allclose(lane.points[-1], (40.0, 5.5), atol=1e-9)
+
+
+# --- splits ---------------------------------------------------------------------------------------
+
+def test_official_split_files_have_the_official_counts():
+    s = {n: realdata.read_split(n) for n in ("nuscenes_train", "nuscenes_val", "nuscenes_test",
+                                             "nuscenes_mini_train", "nuscenes_mini_val")}
+    assert [len(v) for v in s.values()] == [700, 150, 150, 8, 2]
+    train, val, test = (set(s[n]) for n in ("nuscenes_train", "nuscenes_val", "nuscenes_test"))
+    assert not (train & val or train & test or val & test)
+    assert len(train | val | test) == 1000
+    assert set(s["nuscenes_mini_train"]) <= train | val and set(s["nuscenes_mini_val"]) <= train | val
+    assert all(n.startswith("scene-") and len(n) == 10 for v in s.values() for n in v)
+
+
+@pytest.mark.parametrize("name", ["nuscenes_geo_train", "nuscenes_geo_val"])
+def test_geo_split_file_is_vendored_with_its_count_or_says_where_to_get_it(name):
+    path = realdata.SPLIT_DIR / f"{name}.txt"
+    if path.exists():
+        assert len(realdata.read_split(name)) == realdata.SPLIT_COUNTS[name]
+    else:
+        with pytest.raises(FileNotFoundError, match="StreamMapNet.*nusc_split.py"):
+            realdata.read_split(name)
+
+
+def test_geo_split_mechanism(fx, tmp_path, capsys):
+    split_dir = tmp_path / "splits"
+    split_dir.mkdir()
+    placeholders = [f"placeholder-{i:04d}" for i in range(147)]  # not real scene names
+    path = split_dir / "nuscenes_geo_val.txt"
+    path.write_text("# test list\n" + "\n".join(["scene-0103", *placeholders]))
+    src = source(fx, "val", split="geo", split_dir=split_dir)
+    assert src.scenes() == [("scene-0103", 2)]
+    assert "1 of the 148 scenes of nuscenes_geo_val.txt" in capsys.readouterr().out
+    path.write_text("\n".join(["scene-0103", *placeholders[:-1]]))
+    with pytest.raises(ValueError, match="nuscenes_geo_val.txt: split file has 147 names, expected 148"):
+        source(fx, "val", split="geo", split_dir=split_dir)
+    path.write_text("\n".join(["scene-0103", *placeholders[:-1], "scene-0103"]))
+    with pytest.raises(ValueError, match="more than once"):
+        source(fx, "val", split="geo", split_dir=split_dir)
+    with pytest.raises(ValueError, match="split must be 'original' or 'geo'"):
+        source(fx, "val", split="new")
+
+
+def test_cli_summarises_a_split(fx, capsys):
+    nuscenes.main(["--dataroot", str(fx.dataroot), "--version", fx.version, "--subset", "val",
+                   "--image-size", *map(str, IMAGE_HW)])
+    out = capsys.readouterr().out
+    assert "1 scenes, 2 frames" in out and "scene-0103 frame 0" in out
+
+
+# --- bad input --------------------------------------------------------------------------------------
+
+def test_missing_dataroot(tmp_path):
+    with pytest.raises(FileNotFoundError, match=f"{tmp_path / 'nope'}: nuScenes dataroot not found"):
+        nuscenes.make_source(tmp_path / "nope", "train", version="v1.0-mini")
+
+
+def test_missing_table(fx):
+    path = fx.dataroot / fx.version / "ego_pose.json"
+    path.unlink()
+    with pytest.raises(FileNotFoundError, match=f"{path}: file not found"):
+        source(fx)
+
+
+def test_malformed_table(fx):
+    path = fx.dataroot / fx.version / "sample.json"
+    path.write_text('[{"token": "a",')
+    with pytest.raises(ValueError, match=f"{path}: malformed JSON"):
+        source(fx)
+
+
+def test_dangling_token(fx):
+    sd = table(fx, "sample_data")
+    first = fx.frames["scene-0061"][0]["sample"]
+    used = next(r for r in sd if r["sample_token"] == first and r["is_key_frame"])
+    used["ego_pose_token"] = "f" * 32
+    write_table(fx, "sample_data", sd)
+    with pytest.raises(ValueError, match=f"ego_pose.json: no record '{'f' * 32}'"):
+        source(fx)
+
+
+def test_sample_without_a_camera_key_frame(fx):
+    channels = {r["token"]: r["channel"] for r in table(fx, "sensor")}
+    calib = {r["token"]: channels[r["sensor_token"]] for r in table(fx, "calibrated_sensor")}
+    victim = fx.frames["scene-0061"][1]["sample"]
+    sd = [r for r in table(fx, "sample_data") if not (r["sample_token"] == victim and r["is_key_frame"]
+                                                      and calib[r["calibrated_sensor_token"]] == "CAM_FRONT")]
+    write_table(fx, "sample_data", sd)
+    with pytest.raises(ValueError, match=f"sample '{victim}' has no CAM_FRONT key frame"):
+        source(fx)
+
+
+def test_record_lacking_a_field(fx):
+    samples = table(fx, "sample")
+    victim = fx.frames["scene-0061"][1]["sample"]
+    del next(r for r in samples if r["token"] == victim)["timestamp"]
+    write_table(fx, "sample", samples)
+    with pytest.raises(ValueError, match=f"sample.json: record '{victim}' lacks field 'timestamp'"):
+        source(fx)
+
+
+def test_missing_and_unreadable_image(fx):
+    src = source(fx)
+    data = raw_key_data(fx, fx.frames["scene-0061"][1]["sample"])
+    path = fx.dataroot / data["CAM_BACK"][0]["filename"]
+    path.unlink()
+    with pytest.raises(FileNotFoundError, match=f"{path}: image not found"):
+        src.frame("scene-0061", 1)
+    path.write_bytes(b"not a jpeg")
+    with pytest.raises(ValueError, match=f"{path}: unreadable image"):
+        src.frame("scene-0061", 1)
+
+
+def test_image_size_differs_from_table(fx):
+    sd = table(fx, "sample_data")
+    for r in sd:
+        r["width"] = 1600
+    write_table(fx, "sample_data", sd)
+    with pytest.raises(ValueError, match="image is 160x90, the dataset says 1600x90"):
+        source(fx).frame("scene-0061", 0)
+
+
+def test_unknown_map_location(fx):
+    log = table(fx, "log")
+    log[0]["location"] = "mars-base"
+    write_table(fx, "log", log)
+    path = fx.dataroot / "maps" / "expansion" / "mars-base.json"
+    with pytest.raises(FileNotFoundError, match=f"{path}: no map expansion for location 'mars-base'"):
+        source(fx)
+
+
+def test_malformed_or_incomplete_map(fx):
+    path = fx.dataroot / "maps" / "expansion" / f"{fx.location}.json"
+    good = json.loads(path.read_text())
+    path.write_text("{not json")
+    with pytest.raises(ValueError, match=f"{path}: malformed JSON"):
+        source(fx)
+    path.write_text(json.dumps({k: v for k, v in good.items() if k != "lane"}))
+    with pytest.raises(ValueError, match=f"{path}: map expansion lacks the layer 'lane'"):
+        source(fx)
+    path.write_text(json.dumps(dict(good, version="1.2")))
+    with pytest.raises(ValueError, match="version '1.2', need 1.3"):
+        source(fx)
+    broken = dict(good, node=good["node"][1:])
+    path.write_text(json.dumps(broken))
+    with pytest.raises(ValueError, match=f"{path}: .* refers to node '{good['node'][0]['token']}'"):
+        source(fx)
+
+
+def test_bad_arguments(fx):
+    with pytest.raises(ValueError, match="subset must be one of"):
+        source(fx, "test")
+    with pytest.raises(ValueError, match="version must be one of"):
+        nuscenes.make_source(fx.dataroot, "train", version="v2.0")
+    with pytest.raises(ValueError, match="roi must be"):
+        source(fx, roi=(60.0, -1.0))
+    with pytest.raises(ValueError, match="image_size must be"):
+        nuscenes.make_source(fx.dataroot, "train", version=fx.version, image_size=(45.5, 80))
+    with pytest.raises(IndexError, match="has 3 frames, asked for 3"):
+        source(fx).frame("scene-0061", 3)
+
+
+def test_missing_extra_says_how_to_install(monkeypatch):
+    monkeypatch.setitem(sys.modules, "shapely", None)  # makes `import shapely` fail
+    monkeypatch.delitem(sys.modules, "nuscenes")
+    monkeypatch.delitem(sys.modules, "realdata")     # its shared helpers import shapely
+    with pytest.raises(ImportError, match="pip install -r requirements-real.txt"):
+        importlib.import_module("nuscenes")

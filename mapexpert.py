@@ -1,0 +1,501 @@
+"""MapExpert, the whole model of the paper's Figure 1: surround images in, vectorised map elements
+out, frame after frame.
+
+Paper: "MapExpert", section "Architecture Overview" and the implementation details ("We follow
+the majority of the settings from MapTracker"). One frame:
+
+    images (B, N, 3, H, W) --ResNet + FPN (backbone.py)--> multi-scale image features
+        --BEVFormer encoder (bev_encoder.py), BEV queries initialised from the aligned previous BEV-->
+    BEV F_t (B, C, bev_h, bev_w) --temporal fusion (lwmd.py: none | stack | concat | LWMD)--> C_t
+        --sparse expert tracking decoder (decoder.py), TQ(t) = [tracks of t-1, fresh queries]-->
+    per layer: class logits (B, Q, 3) and polylines (B, Q, 20, 2); plus the slice branch and the
+    BEV segmentation head (auxiliary loss), the router outputs, and the state for frame t+1.
+
+A scene change (a sample's scene differs from the state's) resets that sample's fusion memory,
+BEV query initialisation and tracks; the other samples keep theirs.
+
+Run `python mapexpert.py --summary --preset toy` (parameters, total vs active, per component) or
+`python mapexpert.py --bench --preset toy` (inference frames per second, batch 1).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from backbone import RESNET_DEPTHS, ImageBackbone
+from bev_encoder import BEVEncoder
+from decoder import PAD_LOGIT, Queries, SparseExpertDecoder, Tracks, bev_locations
+from experts import JITTER_STD, RouterOutput, param_counts
+from lwmd import FUSION_KINDS, align_bev, make_fusion, relative_pose
+
+# --------------------------------------------------------------------------- configuration
+
+
+@dataclass
+class ModelConfig:
+    """Every size and switch of the model (Table 5's ablations included; the balance loss
+    weight lives in train.TrainConfig). Defaults: the paper-scale nuScenes setting (MapTracker's)."""
+
+    # geometry (design.md)
+    roi: tuple[float, float] = (60.0, 30.0)          # (rx, ry) metres: x in [-rx/2, rx/2], y likewise
+    bev_h: int = 50                                  # BEV rows, along y (MapTracker 60x30 m: 50)
+    bev_w: int = 100                                 # BEV columns, along x (MapTracker: 100, 0.6 m cells)
+    num_cams: int = 6                                # cameras per frame (nuScenes 6, AV2 7)
+    image_size: tuple[int, int] = (480, 800)         # (H, W) input images, for --bench/--summary (MapTracker)
+    num_classes: int = 3                             # ped_crossing, divider, boundary
+    num_points: int = 20                             # points per polyline
+    seg_shape: tuple[int, int] = (100, 200)          # (Hs, Ws) of the seg head (MapTracker canvas 200x100)
+    # backbone (ResNet + FPN, from scratch)
+    backbone_depth: int = 50                         # ResNet depth: 10, 18, 34 (basic), 50, 101 (bottleneck)
+    backbone_width: int = 64                         # channels of the stem / first stage (ResNet: 64)
+    backbone_stages: int = 4                         # ResNet stages built (4: strides 4..32)
+    fpn_levels: int = 3                              # last stages into the FPN (MapTracker: strides 8-32)
+    # BEV encoder (BEVFormer); the FPN also has bev_dim channels
+    bev_dim: int = 256                               # BEV / FPN channels C (MapTracker 256)
+    encoder_layers: int = 2                          # BEVFormer layers (MapTracker 2, StreamMapNet 1)
+    encoder_heads: int = 8                           # deformable attention heads (BEVFormer 8)
+    pillar_z: tuple[float, float] = (-5.0, 3.0)      # pillar height range, metres (BEVFormer pc_range z)
+    pillar_points: int = 4                           # D anchors per pillar (BEVFormer 4)
+    points_per_anchor: int = 2                       # sampling points per anchor and level (BEVFormer 8 / 4)
+    encoder_ffn_dim: int = 512                       # encoder FFN hidden width (BEVFormer 2C)
+    # temporal fusion (lwmd.py, Table 5 "+ LWMD")
+    fusion: str = "lwmd"                             # none | stack (Eq. 1) | concat (MapTracker) | lwmd
+    stack_frames: int = 5                            # S for stack / concat, current frame included
+    # sparse expert tracking decoder
+    dec_dim: int = 512                               # decoder width D (MapTracker 512)
+    decoder_layers: int = 6                          # sparse expert transformer layers (paper 6)
+    dec_heads: int = 8                               # self / cross attention heads
+    dec_points: int = 1                              # sampling points per vertex and head (MapTracker 1)
+    num_queries: int = 100                           # fresh queries TQ_init (MapTracker 100)
+    max_tracks: int = 100                            # track-query slots TQ_element(t-1) (padded)
+    track_score_thr: float = 0.4                     # propagate outputs with score >= this (MapTracker 0.4)
+    use_experts: bool = True                         # sparse experts (True) or a dense SwiGLU FFN (Table 5)
+    num_experts: int = 8                             # N experts per layer (paper 8)
+    top_k: int = 2                                   # K experts per token (paper 2)
+    expert_hidden: int = 704                         # SwiGLU hidden: 2/3 of MapTracker's 1024 FFN, to x64
+    jitter_std: float = JITTER_STD                   # router input jitter (App. B, Table 8)
+    # heads
+    use_slice: bool = True                           # slice head branch (Table 5 "+ Slice Branch")
+    seg_dim: int = 128                               # seg head hidden channels
+
+    def __post_init__(self):
+        for name in ("roi", "image_size", "seg_shape", "pillar_z"):    # lists after a JSON round trip
+            setattr(self, name, tuple(getattr(self, name)))
+        positive = ("bev_h", "bev_w", "num_cams", "num_classes", "backbone_width", "bev_dim",
+                    "encoder_heads", "pillar_points", "points_per_anchor", "encoder_ffn_dim", "dec_dim",
+                    "decoder_layers", "dec_heads", "dec_points", "num_queries", "num_experts", "top_k",
+                    "expert_hidden", "seg_dim")
+        for name in positive:
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"ModelConfig.{name} must be an integer >= 1, got {getattr(self, name)!r}")
+        for name in ("encoder_layers", "max_tracks"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"ModelConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.num_points < 2:
+            raise ValueError(f"ModelConfig.num_points must be >= 2, got {self.num_points}")
+        for name in ("roi", "image_size", "seg_shape", "pillar_z"):
+            if len(getattr(self, name)) != 2:
+                raise ValueError(f"ModelConfig.{name} must have 2 entries, got {getattr(self, name)!r}")
+        if min(self.roi) <= 0 or min(self.image_size) < 1 or min(self.seg_shape) < 1:
+            raise ValueError("ModelConfig.roi, image_size and seg_shape must be positive")
+        if not self.pillar_z[0] < self.pillar_z[1]:
+            raise ValueError(f"ModelConfig.pillar_z must be (low, high) with low < high, got {self.pillar_z}")
+        if self.backbone_depth not in RESNET_DEPTHS:
+            raise ValueError(f"ModelConfig.backbone_depth must be one of {sorted(RESNET_DEPTHS)}, "
+                             f"got {self.backbone_depth}")
+        if not 1 <= self.fpn_levels <= self.backbone_stages <= 4:
+            raise ValueError(f"ModelConfig: need 1 <= fpn_levels <= backbone_stages <= 4, got "
+                             f"fpn_levels={self.fpn_levels}, backbone_stages={self.backbone_stages}")
+        if self.fusion not in FUSION_KINDS:
+            raise ValueError(f"ModelConfig.fusion must be one of {FUSION_KINDS}, got {self.fusion!r}")
+        if self.fusion in ("stack", "concat") and self.stack_frames < 2:
+            raise ValueError(f"ModelConfig.stack_frames must be >= 2 for fusion={self.fusion!r}, "
+                             f"got {self.stack_frames}")
+        if self.top_k > self.num_experts:
+            raise ValueError(f"ModelConfig.top_k ({self.top_k}) must be <= num_experts ({self.num_experts})")
+        if self.bev_dim % self.encoder_heads or self.dec_dim % self.dec_heads:
+            raise ValueError("ModelConfig: bev_dim must be divisible by encoder_heads, dec_dim by dec_heads")
+        if not 0 <= self.track_score_thr <= 1:
+            raise ValueError(f"ModelConfig.track_score_thr must be in [0, 1], got {self.track_score_thr}")
+        if self.jitter_std < 0:
+            raise ValueError(f"ModelConfig.jitter_std must be >= 0, got {self.jitter_std}")
+
+
+PRESETS = {
+    # paper scale, nuScenes: MapTracker's settings (ResNet-50, FPN 3 x 256, 2-layer BEVFormer,
+    # 60 x 30 m on 50 x 100, decoder 512 x 6 layers, 100 queries of 20 points), 8 experts top-2
+    "nuscenes": {},
+    # paper scale, Argoverse 2: 7 ring cameras; "608" images as StreamMapNet's AV2 configs,
+    # width keeping the ring cameras' 1550 x 2048 aspect
+    "av2": dict(num_cams=7, image_size=(608, 800)),
+    # 2 CPU cores in minutes: the toy world's 6 cameras of 64 x 112, a ResNet-10 of 3 stages
+    # (strides 4, 8, 16) with a 2-level FPN, a 25 x 50 BEV (1.2 m cells) of 64 channels, one
+    # encoder layer; the toy map is flat (ground at z = 0), so each pillar is one anchor on the
+    # ground with 4 sampling points; a 3-layer decoder of width 128 with 30 fresh queries and 20
+    # track slots (the toy world has ~7 elements per frame, at most ~15)
+    "toy": dict(image_size=(64, 112), bev_h=25, bev_w=50, seg_shape=(50, 100),
+                backbone_depth=10, backbone_width=16, backbone_stages=3, fpn_levels=2,
+                bev_dim=64, encoder_layers=1, encoder_heads=4, pillar_z=(-0.5, 0.5), pillar_points=1,
+                points_per_anchor=4, encoder_ffn_dim=128, dec_dim=128, decoder_layers=3, dec_heads=4,
+                num_queries=30, max_tracks=20, expert_hidden=128, seg_dim=32),
+}
+
+
+def get_config(name: str, **overrides) -> ModelConfig:
+    """The preset `name` with fields replaced by `overrides` (validated)."""
+    if name not in PRESETS:
+        raise ValueError(f"get_config: unknown preset {name!r}; presets: {sorted(PRESETS)}")
+    names = {f.name for f in dataclasses.fields(ModelConfig)}
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise ValueError(f"get_config: unknown ModelConfig field(s) {unknown}; fields: {sorted(names)}")
+    return ModelConfig(**{**PRESETS[name], **overrides})
+
+
+# --------------------------------------------------------------------------- outputs and state
+
+
+@dataclass
+class FrameOutput:
+    """The model's prediction for one frame of B samples, Q = max_tracks + num_queries queries."""
+
+    layers: list[dict]    # per decoder layer: "logits" (B, Q, 3) class logits (sigmoid, no background),
+                          # "points" (B, Q, 20, 2) normalised (u, v) in [0, 1]
+    slice: dict | None    # the slice branch's prediction, same keys and shapes; None when off
+    query_mask: Tensor    # (B, Q) bool, True for real queries (padding logits are PAD_LOGIT)
+    prev_index: Tensor    # (B, Q) long: a track query's source index in the previous frame's output, else -1
+    track_ids: Tensor     # (B, Q) long persistent ids: track queries keep theirs, fresh queries get one
+                          # when promoted to a track at this frame, -1 otherwise
+    seg: Tensor           # (B, 3, Hs, Ws) BEV segmentation logits (auxiliary loss)
+    router: list[RouterOutput]   # one per decoder layer; empty when experts are off
+    bev: Tensor           # (B, C, bev_h, bev_w) fused BEV
+
+
+@dataclass
+class State:
+    """What the model carries from one frame to the next (opaque to callers)."""
+
+    scenes: list[str]     # (B,) scene of each sample at the last frame
+    ego2global: Tensor    # (B, 4, 4) float64 pose of the last frame
+    bev: Tensor           # (B, C, bev_h, bev_w) last fused BEV, detached (BEV query initialisation)
+    fusion: object        # the fusion module's memory (lwmd.py)
+    tracks: Tracks        # confident outputs of the last frame, to become track queries
+    next_id: Tensor       # (B,) long, the next unused track id of each sample (restarts per scene)
+
+
+# --------------------------------------------------------------------------- heads
+
+
+class SliceHead(nn.Module):
+    """The slice head branch. The paper has one sentence and no code ("a refined slice head branch
+    that independently regresses map element positions and dimensions from slice tensors"); this
+    is this project's reading:
+
+    - slice tensor: the decoder-width BEV sampled (bilinearly) at the 20 vertices of a query's
+      last-layer polyline, S (B, Q, 20, D), the strip of BEV under the element, plus a learned
+      embedding of the vertex index and the query's feature;
+    - from S, a head with its own weights (independent of the decoder's shared heads) regresses
+      the element's position (the centre c of its axis-aligned box), its dimensions (the
+      half-extents h of the box) and each vertex's place r_k inside the box, and classifies:
+
+          c = c0 + h0 * dc,   h = h0 * exp(dh),   p_k = c + h * (r0_k + dr_k),   clipped to [0, 1]
+
+      relative to the box (c0, h0) and the vertex places r0_k of the last-layer polyline,
+      which is detached, so the branch trains the BEV and the queries, not the decoder's
+      polyline. The regression layers start at zero: the branch starts as the last layer.
+
+    Its output has the keys of a decoder layer and is supervised the same way (train.py).
+    """
+
+    def __init__(self, dim: int, num_points: int, num_classes: int, bev_hw: tuple[int, int]):
+        super().__init__()
+        self.vertex_embed = nn.Parameter(torch.randn(num_points, dim) * 0.02)
+        self.mlp = nn.Sequential(nn.Linear(dim, dim), nn.ReLU(inplace=True), nn.Linear(dim, dim),
+                                 nn.ReLU(inplace=True))
+        self.cls = nn.Linear(dim, num_classes)
+        self.box = nn.Linear(dim, 4)        # dc (2), dh (2)
+        self.place = nn.Linear(dim, 2)      # dr_k
+        nn.init.constant_(self.cls.bias, -math.log((1 - 0.01) / 0.01))
+        for lin in (self.box, self.place):
+            nn.init.zeros_(lin.weight)
+            nn.init.zeros_(lin.bias)
+        H, W = bev_hw
+        self.register_buffer("min_half", torch.tensor([0.5 / W, 0.5 / H]), persistent=False)  # half a cell
+
+    def forward(self, query: Tensor, points: Tensor, bev: Tensor, mask: Tensor) -> dict:
+        """query (B, Q, D); points (B, Q, P, 2) last-layer polylines (detached); bev (B, D, H, W);
+        mask (B, Q) bool. Returns {"logits": (B, Q, 3), "points": (B, Q, P, 2)}."""
+        grid = 2 * bev_locations(points) - 1
+        S = F.grid_sample(bev, grid, mode="bilinear", padding_mode="zeros",
+                          align_corners=False).permute(0, 2, 3, 1)                    # (B, Q, P, D)
+        f = self.mlp(S + self.vertex_embed + query[:, :, None])                          # (B, Q, P, D)
+        g = f.mean(2)                                                                    # (B, Q, D)
+        lo, hi = points.amin(2), points.amax(2)                                          # (B, Q, 2)
+        c0, h0 = (lo + hi) / 2, (hi - lo) / 2 + self.min_half
+        r0 = (points - c0[:, :, None]) / h0[:, :, None]
+        dc, dh = self.box(g).split(2, -1)
+        c = c0 + h0 * dc                                                                 # position
+        h = h0 * dh.clamp(max=5).exp()                                                   # dimensions
+        out = (c[:, :, None] + h[:, :, None] * (r0 + self.place(f))).clamp(0, 1)
+        return {"logits": self.cls(g).masked_fill(~mask[..., None], PAD_LOGIT), "points": out}
+
+
+class SegHead(nn.Module):
+    """BEV segmentation for the auxiliary loss (after MapTracker's MapSegHead): conv3x3-BN-ReLU at
+    the BEV resolution, bilinear upsampling to seg_shape, conv1x1 to 3 sigmoid logits (focal prior
+    0.01). The convolution runs before the upsampling, where it is cheaper."""
+
+    def __init__(self, dim: int, hidden: int, num_classes: int, seg_shape: tuple[int, int]):
+        super().__init__()
+        self.seg_shape = seg_shape
+        self.pre = nn.Sequential(nn.Conv2d(dim, hidden, 3, padding=1, bias=False), nn.BatchNorm2d(hidden),
+                                 nn.ReLU(inplace=True))
+        self.out = nn.Conv2d(hidden, num_classes, 1)
+        nn.init.constant_(self.out.bias, -math.log((1 - 0.01) / 0.01))
+
+    def forward(self, bev: Tensor) -> Tensor:
+        """bev (B, C, bev_h, bev_w) -> (B, 3, Hs, Ws) logits."""
+        x = F.interpolate(self.pre(bev), size=self.seg_shape, mode="bilinear", align_corners=False)
+        return self.out(x)
+
+
+# --------------------------------------------------------------------------- the model
+
+
+class MapExpert(nn.Module):
+    """Backbone + FPN, BEV encoder, temporal fusion, sparse expert tracking decoder, heads."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        # ImageNet statistics, the usual input normalisation of a ResNet
+        self.register_buffer("pixel_mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1), False)
+        self.register_buffer("pixel_std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1), False)
+        self.backbone = ImageBackbone(cfg.backbone_depth, cfg.backbone_width, cfg.backbone_stages,
+                                      cfg.fpn_levels, cfg.bev_dim)
+        self.encoder = BEVEncoder(cfg.roi, cfg.bev_h, cfg.bev_w, cfg.bev_dim, cfg.encoder_layers,
+                                  cfg.encoder_heads, cfg.fpn_levels, cfg.num_cams, cfg.pillar_z,
+                                  cfg.pillar_points, cfg.points_per_anchor, cfg.encoder_ffn_dim)
+        self.fusion = make_fusion(cfg.fusion, cfg.bev_dim, cfg.stack_frames, cfg.roi)
+        self.decoder = SparseExpertDecoder(cfg)
+        self.slice_head = (SliceHead(cfg.dec_dim, cfg.num_points, cfg.num_classes, (cfg.bev_h, cfg.bev_w))
+                           if cfg.use_slice else None)
+        self.seg_head = SegHead(cfg.bev_dim, cfg.seg_dim, cfg.num_classes, cfg.seg_shape)
+
+    def _check(self, images: Tensor, ego2img: Tensor, ego2global: Tensor, scenes: list[str],
+               state: State | None) -> None:
+        B = images.shape[0]
+        if images.dim() != 5 or images.shape[1:3] != (self.cfg.num_cams, 3):
+            raise ValueError(f"MapExpert: images must be (B, num_cams={self.cfg.num_cams}, 3, H, W), "
+                             f"got {tuple(images.shape)}")
+        if ego2img.shape != (B, self.cfg.num_cams, 4, 4):
+            raise ValueError(f"MapExpert: ego2img must be {(B, self.cfg.num_cams, 4, 4)}, "
+                             f"got {tuple(ego2img.shape)}")
+        if ego2global.shape != (B, 4, 4):
+            raise ValueError(f"MapExpert: ego2global must be {(B, 4, 4)}, got {tuple(ego2global.shape)}")
+        if len(scenes) != B:
+            raise ValueError(f"MapExpert: scenes must have B={B} names, got {len(scenes)}")
+        if state is not None and len(state.scenes) != B:
+            raise ValueError(f"MapExpert: state holds {len(state.scenes)} samples, the batch has {B} "
+                             f"(pass state=None to start over)")
+
+    def forward(self, images: Tensor, ego2img: Tensor, ego2global: Tensor, scenes: list[str],
+                state: State | None = None) -> tuple[FrameOutput, State]:
+        """images (B, N, 3, H, W) in [0, 1]; ego2img (B, N, 4, 4); ego2global (B, 4, 4) float64;
+        scenes: B scene names; state: the previous frame's State or None (first frame)."""
+        self._check(images, ego2img, ego2global, scenes, state)
+        B, N, _, H, W = images.shape
+        dev = images.device
+        ego2global = ego2global.double()
+        same = [False] * B if state is None else [s == p for s, p in zip(scenes, state.scenes, strict=True)]
+        keep = torch.tensor(same, dtype=torch.bool, device=dev)          # (B,) same scene as the state
+
+        feats = self.backbone(((images.flatten(0, 1) - self.pixel_mean) / self.pixel_std))
+        prev = prev_valid = prev2curr = tracks = memory = None
+        next_id = torch.zeros(B, dtype=torch.long, device=dev)
+        if state is not None:
+            prev2curr = relative_pose(state.ego2global, ego2global)       # (B, 4, 4)
+            prev, prev_valid = align_bev(state.bev, state.ego2global, ego2global, self.cfg.roi)
+            prev_valid = prev_valid & keep.view(B, 1, 1, 1)
+            memory = self.fusion.reset(state.fusion, keep)
+            t = state.tracks
+            tracks = Tracks(t.embed, t.points, t.ids.masked_fill(~keep[:, None], -1),
+                            t.src.masked_fill(~keep[:, None], -1))
+            next_id = state.next_id.masked_fill(~keep, 0)
+
+        bev = self.encoder(feats, ego2img, (H, W), prev, prev_valid)    # F_t
+        bev, memory = self.fusion(bev, ego2global, memory)               # C_t
+        q = self.decoder.queries(B, tracks, prev2curr)                   # TQ(t)
+        layers, routers, hidden, value = self.decoder(q, bev)
+        last = layers[-1]
+        slice_out = (self.slice_head(hidden, last["points"].detach(), value, q.mask)
+                     if self.slice_head is not None else None)
+
+        tracks, track_ids, next_id = self._propagate(last, hidden, q, next_id)
+        out = FrameOutput(layers=layers, slice=slice_out, query_mask=q.mask, prev_index=q.prev_index,
+                          track_ids=track_ids, seg=self.seg_head(bev), router=routers, bev=bev)
+        return out, State(list(scenes), ego2global, bev.detach(), memory, tracks, next_id)
+
+    def _propagate(self, last: dict, hidden: Tensor, q: Queries,
+                   next_id: Tensor) -> tuple[Tracks, Tensor, Tensor]:
+        """TQ_element for the next frame: the max_tracks best real queries with score >= threshold.
+
+        last: the last layer's predictions; hidden (B, Q, D) its query features; q: TQ(t);
+        next_id (B,). Returns the Tracks (detached), the frame's track ids (B, Q) and next_id.
+        """
+        T = self.cfg.max_tracks
+        B, Q = q.mask.shape
+        score = last["logits"].detach().sigmoid().amax(-1).masked_fill(~q.mask, -1.0)   # (B, Q)
+        top, src = score.topk(T, dim=1)                                                  # (B, T)
+        kept = top >= self.cfg.track_score_thr
+        old = q.ids.gather(1, src)                                                       # -1: fresh query
+        new = kept & (old < 0)
+        ids = torch.where(kept, torch.where(new, next_id[:, None] + new.cumsum(1) - 1, old), -1)
+        next_id = next_id + new.sum(1)
+        # the frame's ids: the queries' own (track queries), then the promoted fresh queries'
+        slot = torch.where(kept, src, Q)                                                 # Q = a dump column
+        promoted = torch.full((B, Q + 1), -1, dtype=torch.long, device=src.device).scatter(1, slot, ids)
+        track_ids = torch.where(promoted[:, :Q] >= 0, promoted[:, :Q], q.ids)
+        pts = last["points"].detach()
+        tracks = Tracks(embed=hidden.detach().gather(1, src[..., None].expand(B, T, hidden.shape[-1])),
+                        points=pts.gather(1, src[..., None, None].expand(B, T, *pts.shape[2:])),
+                        ids=ids, src=src.masked_fill(~kept, -1))
+        return tracks, track_ids, next_id
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def component_params(model: MapExpert) -> list[tuple[str, int, int]]:
+    """(name, total, active) parameters per component, the paper's sparse expression."""
+    d = model.decoder
+    parts = [("backbone (ResNet + FPN)", model.backbone), ("BEV encoder", model.encoder),
+             ("temporal fusion", model.fusion)]
+    parts += [(f"decoder layer {i}", layer) for i, layer in enumerate(d.layers)]
+    parts += [("decoder queries / pose / heads", [d.input_proj, d.query_embed, d.ref_embed, d.pose_update,
+                                                   d.query_pos, d.cls_head, d.reg_head])]
+    if model.slice_head is not None:
+        parts.append(("slice branch", model.slice_head))
+    parts.append(("seg head", model.seg_head))
+    rows = []
+    for name, mods in parts:
+        mods = mods if isinstance(mods, list) else [mods]
+        counts = [param_counts(m) for m in mods]
+        rows.append((name, sum(c[0] for c in counts), sum(c[1] for c in counts)))
+    return rows
+
+
+def summary(cfg: ModelConfig) -> None:
+    model = MapExpert(cfg)
+    rows = component_params(model)
+    print(f"{'component':34s} {'total':>12s} {'active':>12s}")
+    for name, total, active in rows:
+        print(f"{name:34s} {total:12,d} {active:12,d}")
+    total, active = param_counts(model)
+    print(f"{'all':34s} {total:12,d} {active:12,d}")
+    rx, ry = cfg.roi
+    print(f"images: {cfg.num_cams} x 3 x {cfg.image_size[0]} x {cfg.image_size[1]}; FPN strides "
+          f"{model.backbone.strides}, {cfg.bev_dim} channels")
+    print(f"BEV: {cfg.bev_h} x {cfg.bev_w} cells of {rx / cfg.bev_w:.2f} x {ry / cfg.bev_h:.2f} m over "
+          f"{rx:g} x {ry:g} m, {cfg.bev_dim} channels; pillars of {cfg.pillar_points} point(s) in z "
+          f"{cfg.pillar_z}")
+    print(f"queries: {cfg.max_tracks} track slots + {cfg.num_queries} fresh = "
+          f"{cfg.max_tracks + cfg.num_queries} x {cfg.num_points} points, width {cfg.dec_dim}, "
+          f"{cfg.decoder_layers} layers, " + (f"{cfg.num_experts} experts top-{cfg.top_k}" if cfg.use_experts
+                                              else "dense SwiGLU") + f" (hidden {cfg.expert_hidden})")
+    print(f"fusion: {cfg.fusion}; slice branch: {'on' if cfg.use_slice else 'off'}; seg {cfg.seg_shape}")
+
+
+def ring_cameras(num_cams: int, image_size: tuple[int, int], fov_deg: float = 70.0,
+                 height: float = 1.5) -> Tensor:
+    """ego2img (num_cams, 4, 4) of a ring of pinhole cameras, evenly spaced in yaw (for --bench).
+
+    Camera axes OpenCV-style (x right, y down, z forward); camera i looks at yaw 2 pi i / num_cams.
+    """
+    H, W = image_size
+    f = W / 2 / math.tan(math.radians(fov_deg) / 2)
+    K = torch.tensor([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]], dtype=torch.float64)
+    mats = []
+    for i in range(num_cams):
+        yaw = 2 * math.pi * i / num_cams
+        fwd = torch.tensor([math.cos(yaw), math.sin(yaw), 0.0], dtype=torch.float64)
+        right = torch.tensor([math.sin(yaw), -math.cos(yaw), 0.0], dtype=torch.float64)
+        down = torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64)
+        cam2ego = torch.eye(4, dtype=torch.float64)
+        cam2ego[:3, :3] = torch.stack([right, down, fwd], 1)
+        cam2ego[2, 3] = height
+        k_pad = torch.eye(4, dtype=torch.float64)
+        k_pad[:3, :3] = K
+        mats.append(k_pad @ torch.linalg.inv(cam2ego))
+    return torch.stack(mats)
+
+
+@torch.no_grad()
+def bench(cfg: ModelConfig, frames: int, warmup: int) -> float:
+    """Inference frames per second, batch 1, tracking on (state carried), on CUDA if there is one."""
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    torch.manual_seed(0)
+    model = MapExpert(cfg).to(device).eval()
+    H, W = cfg.image_size
+    images = torch.rand(1, cfg.num_cams, 3, H, W, device=device)
+    e2i = ring_cameras(cfg.num_cams, cfg.image_size)[None].float().to(device)
+    what = (torch.cuda.get_device_name(device) if device.type == "cuda"
+            else f"{torch.get_num_threads()} threads")
+    print(f"bench: device {device} ({what}), input 1 x {cfg.num_cams} x 3 x {H} x {W}, "
+          f"{warmup} warm-up + {frames} timed frames", flush=True)
+    state = None
+    t0 = time.perf_counter()
+    for i in range(warmup + frames):
+        if i == warmup:
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            t0 = time.perf_counter()
+        pose = torch.eye(4, dtype=torch.float64, device=device)[None].clone()
+        pose[0, 0, 3] = 0.5 * i                                             # drive 0.5 m per frame
+        _, state = model(images, e2i, pose, ["bench"], state)
+        if i >= warmup and (i - warmup) % max(frames // 4, 1) == 0:
+            done = i - warmup + 1
+            el = time.perf_counter() - t0
+            print(f"  frame {done}/{frames}  {el / done * 1e3:.1f} ms/frame  "
+                  f"ETA {el / done * (frames - done):.0f} s", flush=True)
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    fps = frames / (time.perf_counter() - t0)
+    print(f"{fps:.2f} frames/s")
+    return fps
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description="MapExpert model (backbone + FPN, BEVFormer encoder, LWMD, "
+                                "sparse expert tracking decoder, heads). --summary prints parameter counts; "
+                                "--bench times inference.")
+    p.add_argument("--summary", action="store_true",
+                   help="parameters (total vs active) per component, BEV and query sizes")
+    p.add_argument("--bench", action="store_true",
+                   help="inference frames/s, batch 1, on CUDA if available else CPU")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="toy", help="model preset (default: toy)")
+    p.add_argument("--frames", type=int, default=10, help="--bench: timed frames (default 10)")
+    p.add_argument("--warmup", type=int, default=2, help="--bench: untimed frames first (default 2)")
+    p.add_argument("--threads", type=int, help="torch.set_num_threads for a CPU bench (default: torch's)")
+    args = p.parse_args()
+    if not (args.summary or args.bench):
+        p.print_help()
+        return
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    cfg = get_config(args.preset)
+    if args.summary:
+        summary(cfg)
+    if args.bench:
+        bench(cfg, args.frames, args.warmup)
+
+
+if __name__ == "__main__":
+    main()

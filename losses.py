@@ -1,0 +1,307 @@
+"""The losses of Eq. 11 and the track-aware matching they are computed after, over a clip.
+
+Paper: "MapExpert", Appendix "Loss" (Eq. 11); the matching and the loss hyper-parameters follow
+MapTracker, whose settings the paper says it adopts ("We follow the majority of the settings from
+MapTracker"); facts in shared/reference/anchors.md, sections 2.1 and 3. The weights and the
+hyper-parameters are fields of train.TrainConfig.
+
+    L_total = beta_1 L_cls + beta_2 L_reg + beta_3 L_seg + beta_4 L_expert-balance     (Eq. 11)
+
+- L_cls: sigmoid focal loss (gamma 2, alpha 0.25) over the 3 classes, no background class.
+- L_reg: smooth-L1 (beta 0.01) between the predicted 20-point polyline and the ground truth in
+  its best equivalent ordering (both directions; every cyclic shift too for closed elements).
+- L_seg: focal loss on the BEV segmentation head (the paper), plus MapTracker's dice term (the
+  paper says it follows MapTracker, whose seg head has both; dice_weight=0 is the paper's text).
+- L_expert-balance: experts.balance_loss (Eq. 8-10) per decoder layer, summed over the layers.
+Cls and reg are applied to every decoder layer (deep supervision) and to the slice branch, and
+normalised by the number of ground-truth elements (DETR's num_boxes, averaged over processes).
+
+Matching (MapTracker's assigner, track-aware): a track query follows the ground-truth element
+its source query was matched to in the previous frame (by instance id) and is background once
+that element is gone; fresh queries are Hungarian-matched to the remaining elements with the
+cost 5 * focal + 50 * smooth-L1 (min over the orderings), on points normalised to [0, 1].
+
+Clips (MapTracker-style streaming training, `ClipLoss`): the T frames of a clip run in order with
+the model's State carried from frame to frame and detached in between (no backpropagation
+through time); the clip's loss is the mean of its frames' losses (project).
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from scipy.optimize import linear_sum_assignment
+from torch import Tensor, nn
+
+from experts import balance_loss
+
+if TYPE_CHECKING:  # annotations only: train.py builds on this module
+    from train import TrainConfig
+
+FRESH, BACKGROUND = -1, -2     # `follow` codes of a query: free to match / must be background
+
+
+# --------------------------------------------------------------------------- matching
+
+
+def permuted_targets(points: Tensor, closed: Tensor) -> tuple[Tensor, Tensor]:
+    """Every equivalent ordering of each ground-truth polyline (design.md, shape equivalences).
+
+    points: (E, P, 2) sampled evenly in arc length with linspace(0, L, P), so a closed element
+    repeats its first point at the end; closed: (E,) bool.
+    Returns perms (E, 2(P-1), P, 2) and valid (E, 2(P-1)) bool. An open element has 2 orderings
+    (slots 0, 1: forward, reversed); a closed one shifts its P-1 distinct points cyclically, in
+    both directions, and closes each again: 2(P-1) orderings (38 for P = 20, as MapTracker).
+    """
+    E, P, _ = points.shape
+    S = P - 1
+    k = torch.arange(S, device=points.device)
+    shift = (k[:, None] + k[None, :]) % S                                   # (S, S) cyclic shifts
+    ring = points[:, :S]                                                    # (E, S, 2) distinct points
+    rings = torch.cat([ring[:, shift], ring.flip(1)[:, shift]], 1)          # (E, 2S, S, 2)
+    closed_perms = torch.cat([rings, rings[:, :, :1]], 2)                   # re-closed: (E, 2S, P, 2)
+    open_perms = torch.stack([points, points.flip(1)], 1)                   # (E, 2, P, 2)
+    open_perms = torch.cat([open_perms, points[:, None].expand(E, 2 * S - 2, P, 2)], 1)  # pad slots
+    perms = torch.where(closed[:, None, None, None], closed_perms, open_perms)
+    valid = closed[:, None] | (torch.arange(2 * S, device=points.device) < 2)[None]
+    return perms, valid
+
+
+def polyline_distance(pred: Tensor, perms: Tensor, valid: Tensor, beta: float) -> Tensor:
+    """Smooth-L1 distance of a prediction to a target in the target's best ordering:
+
+        d = min_k sum_{p, xy} smoothL1_beta(pred - perms[k]) / P
+
+    pred: (..., P, 2) normalised points; perms: (..., n, P, 2); valid: (..., n) bool; the leading
+    dims broadcast, so (Q, 1, P, 2) against (1, E, n, P, 2) gives the (Q, E) cost table.
+    """
+    x, y = torch.broadcast_tensors(pred[..., None, :, :], perms)            # (..., n, P, 2)
+    d = F.smooth_l1_loss(x, y, reduction="none", beta=beta).sum((-1, -2)) / pred.shape[-2]   # (..., n)
+    return d.masked_fill(~valid, math.inf).min(-1).values
+
+
+def focal_cost(logits: Tensor, labels: Tensor, alpha: float, gamma: float) -> Tensor:
+    """MapTracker's FocalLossCost: the focal loss of "query q is of class c_e" minus that of
+    "q is not of class c_e". logits: (Q, C); labels: (E,) long. Returns (Q, E)."""
+    p = logits.sigmoid()
+    pos = F.softplus(-logits) * alpha * (1 - p) ** gamma         # -log(p) alpha (1-p)^gamma
+    neg = F.softplus(logits) * (1 - alpha) * p ** gamma          # -log(1-p) (1-alpha) p^gamma
+    return (pos - neg)[:, labels]
+
+
+def match_costs(logits: Tensor, points: Tensor, labels: Tensor, perms: Tensor, valid: Tensor,
+                cfg: TrainConfig) -> Tensor:
+    """The Hungarian cost table (Q, E) = cost_cls * focal + cost_reg * smooth-L1 (best ordering).
+
+    logits: (Q, C); points: (Q, P, 2) normalised; labels: (E,); perms, valid: from permuted_targets.
+    """
+    cls = focal_cost(logits, labels, cfg.focal_alpha, cfg.focal_gamma)
+    reg = polyline_distance(points[:, None], perms[None], valid[None], cfg.reg_beta)
+    return cfg.cost_cls * cls + cfg.cost_reg * reg
+
+
+def hungarian(cost: np.ndarray, follow: np.ndarray, gt_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Track-aware one-to-one assignment of queries to ground-truth elements.
+
+    cost: (Q, E); follow: (Q,) the instance id a track query must follow, FRESH (free) or
+    BACKGROUND (a track query whose element is gone, or padding); gt_ids: (E,) instance ids.
+    Track queries are matched first, each only among the elements of its id (an element clipped
+    into pieces keeps its id, so this is a small assignment problem per id); a track query left
+    without an element is background. Fresh queries are then matched to the remaining elements.
+    Returns (query indices, element indices), both (M,) int64.
+    """
+    qs, es = [], []
+    taken = np.zeros(len(gt_ids), bool)
+    for k in np.unique(follow[follow >= 0]):
+        tq, te = np.flatnonzero(follow == k), np.flatnonzero(gt_ids == k)
+        if len(te):
+            r, c = linear_sum_assignment(cost[np.ix_(tq, te)])
+            qs.append(tq[r])
+            es.append(te[c])
+            taken[te[c]] = True
+    fq, fe = np.flatnonzero(follow == FRESH), np.flatnonzero(~taken)
+    r, c = linear_sum_assignment(cost[np.ix_(fq, fe)])
+    qs.append(fq[r])
+    es.append(fe[c])
+    return np.concatenate(qs).astype(np.int64), np.concatenate(es).astype(np.int64)
+
+
+def follow_ids(prev_index: Tensor, query_mask: Tensor, prev_assigned: Tensor | None) -> Tensor:
+    """What each query must be matched to, from where it came from.
+
+    prev_index: (B, Q) long, the previous frame's query a track query was propagated from, -1
+    for fresh queries; query_mask: (B, Q) bool; prev_assigned: (B, Q') long, the instance id the
+    previous frame's queries were matched to (-1 = background), None on a clip's first frame.
+    Returns (B, Q) long: an instance id, FRESH or BACKGROUND (padding, or a track query whose
+    source was background: MapTracker's false-positive tracks).
+    """
+    follow = torch.full_like(prev_index, FRESH)
+    is_track = prev_index >= 0
+    if is_track.any():
+        if prev_assigned is None:
+            raise ValueError("follow_ids: track queries (prev_index >= 0) on a clip's first frame")
+        src = prev_assigned.gather(1, prev_index.clamp_min(0))
+        follow = torch.where(is_track, torch.where(src >= 0, src, BACKGROUND), follow)
+    return follow.masked_fill(~query_mask, BACKGROUND)
+
+
+# --------------------------------------------------------------------------- losses (Eq. 11)
+
+
+def sigmoid_focal(logits: Tensor, target: Tensor, alpha: float, gamma: float) -> Tensor:
+    """Elementwise focal loss, FL = -alpha_t (1 - p_t)^gamma log(p_t), p = sigmoid(logits).
+
+    logits, target: same shape (target in [0, 1]). Returns the same shape.
+    """
+    p = logits.sigmoid()
+    ce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")   # -log(p_t)
+    p_t = p * target + (1 - p) * (1 - target)
+    alpha_t = alpha * target + (1 - alpha) * (1 - target)
+    return alpha_t * (1 - p_t) ** gamma * ce
+
+
+def dice_loss(logits: Tensor, target: Tensor) -> Tensor:
+    """1 - (2 |X n Y| + 1) / (|X| + |Y| + 1) per sample and class, averaged.
+
+    logits, target: (B, C, H, W)."""
+    p = logits.sigmoid().flatten(2)
+    t = target.flatten(2)
+    return (1 - (2 * (p * t).sum(-1) + 1) / (p.sum(-1) + t.sum(-1) + 1)).mean()
+
+
+@dataclass
+class FrameTargets:
+    """Ground truth of one frame of a batch, in the form the losses use."""
+
+    labels: Tensor     # (B, E) long
+    perms: Tensor      # (B, E, n, P, 2) every equivalent ordering, normalised to [0, 1]
+    valid: Tensor      # (B, E, n) bool, which orderings are real
+    ids: Tensor        # (B, E) long instance ids
+    mask: Tensor       # (B, E) bool, True for real elements
+    seg: Tensor        # (B, 3, Hs, Ws) float
+
+
+def frame_targets(batch, t: int, roi: tuple[float, float]) -> FrameTargets:
+    """Frame t of a Batch (data.py): metres -> normalised (u, v) (design.md), orderings built."""
+    rx, ry = roi
+    pts = batch.gt_points[:, t]                                           # (B, E, P, 2) metres
+    norm = torch.stack([(pts[..., 0] + rx / 2) / rx, (pts[..., 1] + ry / 2) / ry], -1)
+    B, E, P, _ = norm.shape
+    perms, valid = permuted_targets(norm.reshape(B * E, P, 2), batch.gt_closed[:, t].reshape(-1))
+    return FrameTargets(batch.gt_labels[:, t], perms.reshape(B, E, *perms.shape[1:]),
+                        valid.reshape(B, E, -1), batch.gt_ids[:, t], batch.gt_mask[:, t],
+                        batch.gt_seg[:, t])
+
+
+def detection_loss(pred: dict, query_mask: Tensor, follow: Tensor, tg: FrameTargets, num_pos: float,
+                   cfg: TrainConfig) -> tuple[Tensor, Tensor, Tensor]:
+    """L_cls and L_reg of one decoder layer (or the slice branch), after matching.
+
+    pred: {"logits": (B, Q, C), "points": (B, Q, P, 2)}; query_mask, follow: (B, Q);
+    num_pos: the normaliser (matched elements per process). Returns (cls, reg, assigned (B, Q)
+    long: the instance id each query was matched to, -1 for background).
+    """
+    logits, points = pred["logits"], pred["points"]
+    target = torch.zeros_like(logits)
+    assigned = torch.full_like(follow, -1)
+    q_all, e_all, b_all = [], [], []
+    with torch.no_grad():
+        for b in range(logits.shape[0]):                              # padding is never matched
+            qr, er = query_mask[b].nonzero().squeeze(1), tg.mask[b].nonzero().squeeze(1)   # (Q_b,), (E_b,)
+            cost = match_costs(logits[b, qr].float(), points[b, qr].float(), tg.labels[b, er],
+                               tg.perms[b, er], tg.valid[b, er], cfg)
+            q, e = hungarian(cost.cpu().numpy(), follow[b, qr].cpu().numpy(), tg.ids[b, er].cpu().numpy())
+            q, e = qr[torch.from_numpy(q).to(qr.device)], er[torch.from_numpy(e).to(er.device)]
+            q_all.append(q)
+            e_all.append(e)
+            b_all.append(torch.full_like(q, b))
+    q, e, b = torch.cat(q_all), torch.cat(e_all), torch.cat(b_all)
+    target[b, q, tg.labels[b, e]] = 1.0
+    assigned[b, q] = tg.ids[b, e]
+    cls = (sigmoid_focal(logits, target, cfg.focal_alpha, cfg.focal_gamma)
+           * query_mask[..., None]).sum() / num_pos
+    reg = polyline_distance(points[b, q], tg.perms[b, e], tg.valid[b, e], cfg.reg_beta).sum() / num_pos
+    return cls, reg, assigned
+
+
+PARTS = ("cls", "reg", "seg", "dice", "balance")   # the weighted terms of Eq. 11, they sum to the loss
+
+
+def frame_loss(out, tg: FrameTargets, follow: Tensor, num_pos: Tensor, cfg: TrainConfig
+               ) -> tuple[Tensor, Tensor, Tensor]:
+    """Eq. 11 for one frame, with deep supervision on every decoder layer and the slice branch.
+
+    out: mapexpert.FrameOutput; follow: (B, Q) from follow_ids; num_pos: scalar normaliser.
+    Returns (loss, parts (5,) detached, in PARTS order, assigned (B, Q): the last layer's matching,
+    which the next frame's track queries follow).
+    """
+    if out.seg.shape != tg.seg.shape:
+        raise ValueError(f"segmentation: the model predicts {tuple(out.seg.shape)} but the ground truth "
+                         f"is {tuple(tg.seg.shape)}; ModelConfig.seg_shape must match the data's seg_shape")
+    cls = reg = out.seg.new_zeros(())
+    for layer in out.layers:                                     # deep supervision, equal weights
+        c, r, assigned = detection_loss(layer, out.query_mask, follow, tg, num_pos, cfg)
+        cls, reg = cls + c, reg + r
+    if out.slice is not None:
+        c, r, _ = detection_loss(out.slice, out.query_mask, follow, tg, num_pos, cfg)
+        cls, reg = cls + cfg.slice_weight * c, reg + cfg.slice_weight * r
+    seg = sigmoid_focal(out.seg, tg.seg, cfg.focal_alpha, cfg.focal_gamma).mean()
+    dice = dice_loss(out.seg, tg.seg)
+    if out.router:                                               # Eq. 8, summed over decoder layers
+        balance = sum(balance_loss(r, cfg.balance_alpha) for r in out.router)
+    else:
+        balance = out.seg.new_zeros(())
+    parts = torch.stack([cfg.cls_weight * cls, cfg.reg_weight * reg, cfg.seg_weight * seg,
+                         cfg.dice_weight * dice, cfg.balance_weight * balance])   # Eq. 11 terms
+    return parts.sum(), parts.detach(), assigned
+
+
+def detached(obj):
+    """A copy of the model's opaque frame-to-frame State with every tensor detached, so no gradient
+    flows back into earlier frames (MapTracker/StreamMapNet keep their memories detached)."""
+    if isinstance(obj, Tensor):
+        return obj.detach()
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        new = copy.copy(obj)
+        for f in fields(obj):
+            object.__setattr__(new, f.name, detached(getattr(obj, f.name)))
+        return new
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(detached(x) for x in obj)
+    return obj
+
+
+class ClipLoss(nn.Module):
+    """The model run frame by frame over a clip, state carried and detached, and the clip's loss.
+
+    Model and loss in one module make one clip one forward pass for DistributedDataParallel,
+    which cannot take several forward calls before one backward.
+    """
+
+    def __init__(self, model: nn.Module, cfg: TrainConfig, roi: tuple[float, float]):
+        super().__init__()
+        self.model, self.cfg, self.roi = model, cfg, roi
+
+    def forward(self, batch, num_pos: Tensor) -> tuple[Tensor, Tensor]:
+        """batch: data.Batch of B clips of T frames; num_pos: (T,) the cls/reg normaliser of each frame.
+
+        Returns (loss, parts (5,)): the mean over the frames.
+        """
+        T = batch.images.shape[1]
+        state, assigned = None, None                              # a clip starts without memory
+        loss, parts = 0.0, 0.0
+        for t in range(T):
+            out, state = self.model(batch.images[:, t], batch.ego2img[:, t], batch.ego2global[:, t],
+                                    batch.scenes, state)
+            follow = follow_ids(out.prev_index, out.query_mask, assigned)
+            loss_t, parts_t, assigned = frame_loss(out, frame_targets(batch, t, self.roi), follow,
+                                                   num_pos[t], self.cfg)
+            loss, parts = loss + loss_t / T, parts + parts_t / T
+            state = detached(state)
+        return loss, parts

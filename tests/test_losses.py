@@ -1,0 +1,225 @@
+"""losses.py: matcher vs brute force, cost table and losses vs their formulas, ordering invariance."""
+import itertools
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import losses
+from losses import BACKGROUND, FRESH
+from train import TrainConfig
+
+torch.set_num_threads(1)
+
+
+# --------------------------------------------------------------------------- independent oracles
+
+
+def oracle_orderings(points: np.ndarray, closed: bool) -> list[np.ndarray]:
+    """All equivalent orderings written out with Python lists (open: 2; closed: 19 shifts x 2)."""
+    pts = [tuple(p) for p in points]
+    if not closed:
+        return [np.array(pts), np.array(pts[::-1])]
+    ring = pts[:-1]                                     # the last point repeats the first
+    out = []
+    for direction in (ring, ring[::-1]):
+        for s in range(len(ring)):
+            seq = direction[s:] + direction[:s]
+            out.append(np.array(seq + [seq[0]]))
+    return out
+
+
+def oracle_reg(pred: np.ndarray, target: np.ndarray, closed: bool, beta: float) -> float:
+    """Min over the orderings of the mean over points of the summed smooth-L1 over x and y."""
+    def sl1(x):
+        x = abs(x)
+        return 0.5 * x * x / beta if x < beta else x - 0.5 * beta
+    return min(sum(sl1(d) for d in (pred - o).ravel()) / len(pred) for o in oracle_orderings(target, closed))
+
+
+def oracle_cost(logit: np.ndarray, label: int, pred: np.ndarray, target: np.ndarray, closed: bool,
+                cfg: TrainConfig) -> float:
+    """cost_cls * (focal(positive) - focal(negative)) + cost_reg * oracle_reg."""
+    p = 1 / (1 + math.exp(-logit[label]))
+    a, g = cfg.focal_alpha, cfg.focal_gamma
+    cls = -math.log(p) * a * (1 - p) ** g - (-math.log(1 - p) * (1 - a) * p ** g)
+    return cfg.cost_cls * cls + cfg.cost_reg * oracle_reg(pred, target, closed, cfg.reg_beta)
+
+
+def random_element(rng, closed: bool, P: int = 20) -> np.ndarray:
+    if closed:
+        ring = rng.uniform(0.2, 0.8, (P - 1, 2))
+        return np.concatenate([ring, ring[:1]])
+    return rng.uniform(0.0, 1.0, (P, 2))
+
+
+def small_problem(seed: int, Q: int = 5, closed=(False, True, False)):
+    rng = np.random.default_rng(seed)
+    E = len(closed)
+    gts = np.stack([random_element(rng, c) for c in closed])                 # (E, 20, 2)
+    pred = rng.uniform(0, 1, (Q, 20, 2))
+    pred[1] = oracle_orderings(gts[1], True)[7] + rng.normal(0, 0.01, (20, 2))   # near a shifted copy
+    logits = rng.normal(0, 1.5, (Q, 3))
+    labels = rng.integers(0, 3, E)
+    return logits, pred, labels, gts, np.array(closed)
+
+
+# --------------------------------------------------------------------------- matching
+
+
+def test_permuted_targets_are_exactly_the_equivalent_orderings():
+    rng = np.random.default_rng(0)
+    for closed in (False, True):
+        pts = random_element(rng, closed)
+        perms, valid = losses.permuted_targets(torch.tensor(pts)[None], torch.tensor([closed]))
+        got = sorted(p.tobytes() for p in perms[0][valid[0]].numpy())
+        want = sorted(o.tobytes() for o in oracle_orderings(pts, closed))
+        assert len(got) == (38 if closed else 2)
+        assert got == want
+
+
+def test_cost_table_equals_its_formula():
+    cfg = TrainConfig()
+    logits, pred, labels, gts, closed = small_problem(1)
+    perms, valid = losses.permuted_targets(torch.tensor(gts), torch.tensor(closed))
+    cost = losses.match_costs(torch.tensor(logits), torch.tensor(pred), torch.tensor(labels), perms, valid,
+                              cfg)
+    want = [[oracle_cost(logits[q], labels[e], pred[q], gts[e], closed[e], cfg) for e in range(len(gts))]
+            for q in range(len(pred))]
+    np.testing.assert_allclose(cost.numpy(), np.array(want), rtol=1e-10, atol=1e-10)
+
+
+def brute_force(cost: np.ndarray, allowed) -> float:
+    """Min total cost over all assignments of every element to a distinct allowed query."""
+    Q, E = cost.shape
+    best = math.inf
+    for qs in itertools.permutations(range(Q), E):
+        if all(allowed(q, e) for e, q in enumerate(qs)):
+            best = min(best, sum(cost[q, e] for e, q in enumerate(qs)))
+    return best
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_matcher_equals_brute_force(seed):
+    rng = np.random.default_rng(100 + seed)
+    Q, E = 6, 4
+    cost = rng.normal(0, 1, (Q, E))
+    ids = np.array([10, 11, 12, 13])
+    q, e = losses.hungarian(cost, np.full(Q, FRESH), ids)
+    assert sorted(e) == list(range(E)) and len(set(q)) == E
+    assert cost[q, e].sum() == pytest.approx(brute_force(cost, lambda q, e: True), abs=1e-12)
+    # track-aware: query 0 follows id 12, query 1 follows a vanished id, query 2 is a dead track
+    follow = np.array([12, 99, BACKGROUND, FRESH, FRESH, FRESH])
+    q, e = losses.hungarian(cost, follow, ids)
+    assert dict(zip(q, e, strict=True))[0] == 2 and 1 not in q and 2 not in q
+    allowed = lambda q, e: follow[q] == ids[e] or (follow[q] == FRESH and ids[e] != 12)  # noqa: E731
+    assert cost[q, e].sum() == pytest.approx(brute_force(cost, allowed), abs=1e-12)
+
+
+def test_track_query_takes_the_cheaper_piece_of_its_element():
+    # elements 0 and 2 are two ROI pieces of instance 5; the track query takes one, a fresh one the other
+    cost = np.array([[3.0, 0.0, 1.0],      # track query following 5: piece 2 is cheaper for it
+                     [0.0, 9.0, 0.0],      # fresh
+                     [9.0, 0.0, 9.0]])     # fresh
+    q, e = losses.hungarian(cost, np.array([5, FRESH, FRESH]), np.array([5, 6, 5]))
+    assert dict(zip(q, e, strict=True)) == {0: 2, 1: 0, 2: 1}
+
+
+def test_follow_ids_from_previous_assignment():
+    prev_assigned = torch.tensor([[7, -1, 3]])              # previous frame: q0 -> id 7, q1 bg, q2 -> id 3
+    prev_index = torch.tensor([[2, 1, 0, -1, -1]])          # two tracks of matched sources, one of bg
+    mask = torch.tensor([[True, True, True, True, False]])  # the last query is padding
+    f = losses.follow_ids(prev_index, mask, prev_assigned)
+    assert f.tolist() == [[3, BACKGROUND, 7, FRESH, BACKGROUND]]
+    assert losses.follow_ids(torch.full((1, 3), -1), torch.ones(1, 3, dtype=torch.bool), None).tolist() \
+        == [[FRESH] * 3]
+
+
+# --------------------------------------------------------------------------- losses
+
+
+def test_focal_loss_equals_its_formula():
+    rng = np.random.default_rng(3)
+    x = rng.normal(0, 2, 50)
+    t = rng.integers(0, 2, 50).astype(float)
+    a, g = 0.25, 2.0
+    got = losses.sigmoid_focal(torch.tensor(x), torch.tensor(t), a, g).numpy()
+    want = []
+    for xi, ti in zip(x, t, strict=True):
+        p = 1 / (1 + math.exp(-xi))
+        want.append(-a * (1 - p) ** g * math.log(p) if ti == 1 else -(1 - a) * p ** g * math.log(1 - p))
+    np.testing.assert_allclose(got, want, rtol=1e-10)
+
+
+def dice_oracle(logits: np.ndarray, target: np.ndarray) -> float:
+    vals = []
+    for b in range(logits.shape[0]):
+        for c in range(logits.shape[1]):
+            p = 1 / (1 + np.exp(-logits[b, c]))
+            vals.append(1 - (2 * (p * target[b, c]).sum() + 1) / (p.sum() + target[b, c].sum() + 1))
+    return float(np.mean(vals))
+
+
+def test_dice_loss_equals_its_formula():
+    rng = np.random.default_rng(4)
+    x, t = rng.normal(0, 1, (2, 3, 4, 5)), (rng.uniform(size=(2, 3, 4, 5)) > 0.7).astype(float)
+    got = losses.dice_loss(torch.tensor(x), torch.tensor(t)).item()
+    assert got == pytest.approx(dice_oracle(x, t), rel=1e-12)
+
+
+def targets_of(gts: np.ndarray, closed: np.ndarray, labels: np.ndarray) -> losses.FrameTargets:
+    perms, valid = losses.permuted_targets(torch.tensor(gts), torch.tensor(closed))
+    E = len(gts)
+    return losses.FrameTargets(torch.tensor(labels)[None], perms[None], valid[None],
+                               torch.arange(E)[None] + 100, torch.ones(1, E, dtype=torch.bool),
+                               torch.zeros(1, 3, 4, 4))
+
+
+def test_regression_loss_is_invariant_to_the_targets_ordering():
+    cfg = TrainConfig()
+    logits, pred, labels, gts, closed = small_problem(5)
+    out = {"logits": torch.tensor(logits)[None], "points": torch.tensor(pred)[None]}
+    qmask = torch.ones(1, len(pred), dtype=torch.bool)
+    follow = torch.full((1, len(pred)), FRESH)
+    cls0, reg0, assigned0 = losses.detection_loss(out, qmask, follow, targets_of(gts, closed, labels), 3.0,
+                                                  cfg)
+    rng = np.random.default_rng(6)
+    for _ in range(4):
+        orderings = [oracle_orderings(g, c) for g, c in zip(gts, closed, strict=True)]
+        moved = np.stack([o[rng.integers(len(o))] for o in orderings])
+        tg = targets_of(moved, closed, labels)
+        cls, reg, assigned = losses.detection_loss(out, qmask, follow, tg, 3.0, cfg)
+        assert reg.item() == pytest.approx(reg0.item(), rel=1e-12)
+        assert cls.item() == pytest.approx(cls0.item(), rel=1e-12)
+        assert torch.equal(assigned, assigned0)
+    # and it is the regression of each matched pair in its best ordering, divided by num_pos
+    query_of = {int(i) - 100: k for k, i in enumerate(assigned0[0]) if i >= 0}
+    want = sum(oracle_reg(pred[query_of[e]], gts[e], closed[e], cfg.reg_beta) for e in range(3)) / 3.0
+    assert reg0.item() == pytest.approx(want, rel=1e-9)
+
+
+def test_detection_loss_is_zero_regression_for_a_perfect_prediction():
+    cfg = TrainConfig()
+    _, _, labels, gts, closed = small_problem(7, Q=3)
+    pred = np.stack([oracle_orderings(g, c)[-1] for g, c in zip(gts, closed, strict=True)])[[2, 0, 1]]
+    logits = np.full((3, 3), -8.0)
+    logits[[0, 1, 2], labels[[2, 0, 1]]] = 8.0
+    out = {"logits": torch.tensor(logits)[None], "points": torch.tensor(pred)[None]}
+    everything = torch.ones(1, 3, dtype=torch.bool)
+    cls, reg, assigned = losses.detection_loss(out, everything, torch.full((1, 3), FRESH),
+                                               targets_of(gts, closed, labels), 3.0, cfg)
+    assert reg.item() == 0.0 and cls.item() < 1e-6
+    assert assigned.tolist() == [[102, 100, 101]]
+
+
+def test_frame_without_elements_makes_every_query_background():
+    cfg = TrainConfig()
+    tg = targets_of(np.zeros((0, 20, 2)), np.zeros(0, bool), np.zeros(0, np.int64))
+    logits = torch.tensor([[[-1.0, 0.5, 2.0], [0.0, -3.0, 1.0]]], dtype=torch.float64)
+    out = {"logits": logits, "points": torch.rand(1, 2, 20, 2, dtype=torch.float64)}
+    follow = torch.tensor([[FRESH, 7]])                    # a fresh query and a track of a vanished element
+    cls, reg, assigned = losses.detection_loss(out, torch.ones(1, 2, dtype=torch.bool), follow, tg, 1.0, cfg)
+    p = torch.sigmoid(logits)
+    assert cls.item() == pytest.approx(float((-(1 - 0.25) * p ** 2 * torch.log(1 - p)).sum()), rel=1e-12)
+    assert reg.item() == 0.0 and assigned.tolist() == [[-1, -1]]

@@ -1,0 +1,243 @@
+"""train.py: overfitting, resume, bad input, DDP, the state carried between frames, the CLI."""
+import hashlib
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+import losses
+import train
+
+torch.set_num_threads(1)
+
+
+# --------------------------------------------------------------------------- training runs (tiny toy world)
+
+TINY = ["model.image_size=(32,56)", "model.num_cams=2", "toy.cameras=('CAM_FRONT','CAM_BACK')",
+        "model.bev_h=10", "model.bev_w=20", "model.seg_shape=(10,20)", "model.backbone_width=8",
+        "model.bev_dim=16", "model.encoder_heads=2", "model.encoder_ffn_dim=32", "model.dec_dim=32",
+        "model.dec_heads=2", "model.decoder_layers=2", "model.num_queries=16", "model.max_tracks=4",
+        "model.num_experts=4", "model.expert_hidden=32", "model.seg_dim=8", "toy.supersample=1",
+        "toy.train_scenes=3", "toy.val_scenes=1", "toy.frames_per_scene=4", "toy.cache_scenes=3",
+        "train.batch_size=2", "train.warmup_steps=3", "train.log_every=1", "train.num_workers=0"]
+REPO = Path(__file__).resolve().parents[1]
+
+
+def cli(out, *args, sets=()):
+    argv = ["--preset", "toy", "--out", str(out), "--no-eval", "--threads", "1"]
+    for s in (*TINY, *sets):
+        argv += ["--set", s]
+    return train.main(argv + list(args))
+
+
+def params(ckpt_path) -> dict:
+    from mapexpert import MapExpert
+    ck = train.load_checkpoint(ckpt_path)
+    names = {n for n, _ in MapExpert(ck["config"].model).named_parameters()}
+    return {k: v for k, v in ck["model"].items() if k in names}
+
+
+def snapshot(folder: Path) -> dict:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir())}
+
+
+def test_tiny_model_overfits_one_clip(tmp_path):
+    one_clip = ["toy.train_scenes=1", "toy.frames_per_scene=3", "train.batch_size=1", "train.lr=3e-3",
+                "train.warmup_steps=10"]
+    cli(tmp_path, "--steps", "120", sets=one_clip)
+    losses = [json.loads(line)["loss"] for line in (tmp_path / "train.jsonl").read_text().splitlines()]
+    assert len(losses) == 120 and all(map(math.isfinite, losses))
+    assert losses[0] / min(losses) > 10, (losses[0], min(losses))
+    assert (tmp_path / "loss.png").stat().st_size > 0
+
+
+def interrupt_at(monkeypatch, step: int, frames: int):
+    """Send SIGINT to this process during training step `step` (frame_loss runs once per frame)."""
+    calls = {"n": 0}
+    original = losses.frame_loss
+
+    def wrapped(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == step * frames:
+            os.kill(os.getpid(), signal.SIGINT)
+        return original(*a, **k)
+    monkeypatch.setattr(losses, "frame_loss", wrapped)
+
+
+def test_resume_after_a_budget_stop_and_a_ctrl_c_equals_a_straight_run(tmp_path, monkeypatch, capsys):
+    # the split run also loads its clips in a DataLoader worker, which must not change them
+    straight, split = tmp_path / "straight", tmp_path / "split"
+    cli(straight, "--steps", "6")
+    cli(split, "--steps", "2", sets=["train.total_steps=6", "train.num_workers=1"])   # stopped by the budget
+    assert train.load_checkpoint(split / "ckpt.pt")["step"] == 2
+    interrupt_at(monkeypatch, 2, frames=3)                              # Ctrl-C in the 2nd resumed step
+    result = train.main(["--resume", str(split / "ckpt.pt"), "--no-eval"])
+    assert result["step"] == 4 and "interrupted at step 4" in capsys.readouterr().out
+    monkeypatch.undo()
+    assert train.main(["--resume", str(split / "ckpt.pt"), "--no-eval"])["step"] == 6
+    a, b = params(straight / "ckpt.pt"), params(split / "ckpt.pt")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    ka, kb = (train.load_checkpoint(p / "ckpt.pt") for p in (straight, split))
+    assert all(torch.equal(x, y) for x, y in zip(ka["model"].values(), kb["model"].values(), strict=True))
+    steps = [json.loads(line)["step"] for line in (split / "train.jsonl").read_text().splitlines()]
+    assert steps == [1, 2, 3, 4, 5, 6]
+
+
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+    calls = {"n": 0}
+    original = losses.frame_loss
+
+    def poisoned(*a, **k):
+        calls["n"] += 1
+        loss, parts, assigned = original(*a, **k)
+        return (loss * math.nan, parts, assigned) if calls["n"] > 3 * 3 else (loss, parts, assigned)
+    monkeypatch.setattr(losses, "frame_loss", poisoned)
+    with pytest.raises(SystemExit, match=r"non-finite loss .* at step 4 .* good checkpoint .*\(step 2\)"):
+        cli(tmp_path, "--steps", "6", sets=["train.ckpt_every=2"])
+    assert train.load_checkpoint(tmp_path / "ckpt.pt")["step"] == 2
+    assert not (tmp_path / "ckpt.pt.tmp").exists()
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    cli(out, "--steps", "1")
+    return out
+
+
+def test_missing_or_corrupt_checkpoint_is_a_clear_error_and_changes_nothing(finished_run, tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope.pt: no such file"):
+        train.load_checkpoint(tmp_path / "nope.pt")
+    with pytest.raises(SystemExit, match="nope.pt: no such file"):
+        train.main(["--resume", str(tmp_path / "nope.pt"), "--no-eval"])
+    good = (finished_run / "ckpt.pt").read_bytes()
+    for name, data in (("garbage.pt", b"not a checkpoint"), ("truncated.pt", good[: len(good) // 2])):
+        (tmp_path / name).write_bytes(data)
+        before = snapshot(tmp_path)
+        with pytest.raises(ValueError, match=f"{name}: cannot be read, the file is corrupt"):
+            train.load_checkpoint(tmp_path / name)
+        with pytest.raises(SystemExit, match="corrupt"):
+            train.main(["--resume", str(tmp_path / name), "--no-eval"])
+        assert snapshot(tmp_path) == before
+    torch.save({"weights": torch.zeros(2)}, tmp_path / "foreign.pt")
+    with pytest.raises(ValueError, match="foreign.pt: not a mapexpert-train-1 checkpoint"):
+        train.load_checkpoint(tmp_path / "foreign.pt")
+
+
+def test_checkpoint_from_another_config_is_a_clear_error_and_changes_nothing(finished_run, tmp_path):
+    before = snapshot(finished_run)
+    with pytest.raises(SystemExit, match=r"another configuration .*model\.dec_dim: 32 != 64"):
+        train.main(["--resume", str(finished_run / "ckpt.pt"), "--no-eval", "--preset", "toy"]
+                   + [a for s in (*TINY, "model.dec_dim=64") for a in ("--set", s)])
+    # a checkpoint whose configuration this code does not know (another version of ModelConfig)
+    ck = torch.load(finished_run / "ckpt.pt", weights_only=True)
+    ck["model_cfg"]["hidden_size"] = 7
+    torch.save(ck, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match=r"other.pt: its configuration does not fit .*hidden_size"):
+        train.load_model(tmp_path / "other.pt")
+    with pytest.raises(SystemExit, match="exists: continue with --resume"):
+        cli(finished_run, "--steps", "1")                                      # would overwrite the run
+    other = tmp_path / "other_run"
+    other.mkdir()
+    (other / "ckpt.pt").write_bytes((finished_run / "ckpt.pt").read_bytes())
+    with pytest.raises(SystemExit, match="exists: continue with --resume"):    # a resume into another run
+        train.main(["--resume", str(finished_run / "ckpt.pt"), "--out", str(other), "--no-eval"])
+    assert snapshot(finished_run) == before and snapshot(other) == {"ckpt.pt": before["ckpt.pt"]}
+
+
+def test_load_model_gives_the_trained_weights_in_eval_mode(finished_run):
+    model, ck = train.load_model(finished_run / "ckpt.pt")
+    assert not model.training and ck["step"] == 1
+    assert all(torch.equal(v, ck["model"][k]) for k, v in model.state_dict().items())
+
+
+def test_unknown_preset_data_source_or_field_is_a_clear_error(tmp_path):
+    out = tmp_path / "never"
+    for argv, message in (
+            (["--preset", "nope"], "unknown preset 'nope'"),
+            (["--set", "data.source=carla"], "unknown data source 'carla'"),
+            (["--data", "nuscenes"], "needs --dataroot PATH"),
+            (["--set", "train.lrr=1"], "TrainConfig has no field 'lrr'|field 'lrr' is in no section"),
+            (["--set", "train.lr=fast"], "TrainConfig.lr is float"),
+            (["--set", "model.num_cams=3"], "model.num_cams=3 but the toy world has 6 cameras"),
+            (["--data", "av2", "--dataroot", str(tmp_path / "no_av2")], "no_av2: Argoverse 2 dataroot not")):
+        with pytest.raises(SystemExit, match=message):
+            train.main(argv + ["--out", str(out), "--no-eval"])
+    with pytest.raises(SystemExit):                                            # argparse: invalid choice
+        train.main(["--data", "carla", "--out", str(out)])
+    assert not out.exists()
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_ddp_two_cpu_processes_equal_one_process_with_the_same_global_batch(tmp_path):
+    sets = ["train.batch_size=1", "model.jitter_std=0.0"]       # jitter draws differ per process
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--nnodes=1",
+           f"--master_port={free_port()}", str(REPO / "train.py"), "--preset", "toy", "--out",
+           str(tmp_path / "ddp"), "--no-eval", "--threads", "1", "--steps", "3", "--device", "cpu"]
+    cmd += [a for s in (*TINY, *sets) for a in ("--set", s)]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "2 process(es) on cpu, global batch 2" in proc.stdout
+    cli(tmp_path / "one", "--steps", "3", "--device", "cpu", sets=[*sets, "train.accum_steps=2"])
+    ddp, one = params(tmp_path / "ddp" / "ckpt.pt"), params(tmp_path / "one" / "ckpt.pt")
+    assert max((ddp[k] - one[k]).abs().max().item() for k in ddp) < 1e-6
+    assert len(train.load_checkpoint(tmp_path / "ddp" / "ckpt.pt")["rng"]) == 2    # an RNG state per process
+
+
+def test_state_carried_between_frames_holds_no_graph():
+    from mapexpert import MapExpert
+    cfg = train.make_config("toy", TINY).model
+    model = MapExpert(cfg)
+    images = torch.rand(1, cfg.num_cams, 3, *cfg.image_size)
+    ego2img = torch.eye(4).expand(1, cfg.num_cams, 4, 4)
+    out, state = model(images, ego2img, torch.eye(4, dtype=torch.float64)[None], ["s"], None)
+    out, state = model(images, ego2img, torch.eye(4, dtype=torch.float64)[None], ["s"], state)
+
+    def tensors(obj):
+        if isinstance(obj, torch.Tensor):
+            yield obj
+        elif hasattr(obj, "__dataclass_fields__"):
+            for name in obj.__dataclass_fields__:
+                yield from tensors(getattr(obj, name))
+        elif isinstance(obj, (list, tuple)):
+            for x in obj:
+                yield from tensors(x)
+    assert any(t.requires_grad for t in tensors(state))      # the fused BEV memory keeps its graph ...
+    kept = losses.detached(state)
+    assert not any(t.requires_grad for t in tensors(kept))   # ... until the trainer detaches it
+    assert len(list(tensors(kept))) == len(list(tensors(state)))
+
+
+def test_main_command_trains_for_its_minutes_then_evaluates_and_draws(tmp_path, capsys):
+    argv = ["--preset", "toy", "--minutes", "0.15", "--out", str(tmp_path), "--threads", "1"]
+    result = train.main(argv + [a for s in TINY for a in ("--set", s)])
+    printed = capsys.readouterr().out
+    ck = train.load_checkpoint(tmp_path / "ckpt.pt")
+    assert "schedule fitted to --minutes 0.15" in printed and ck["step"] > train.FIT_AFTER
+    assert ck["step"] == ck["config"].train.total_steps or "--minutes 0.15 used" in printed
+    assert 0.0 <= result["eval"]["mAP"] <= 1.0
+    assert json.loads((tmp_path / "eval" / "metrics.json").read_text())["step"] == ck["step"]
+    assert all(Path(p).stat().st_size > 0 for p in result["eval"]["figures"]) and result["eval"]["figures"]
+    assert (tmp_path / "loss.png").stat().st_size > 0
+
+
+def test_show_config_lines_are_set_arguments_that_reproduce_it(capsys):
+    train.main(["--show-config", "--set", "train.lr=2e-3", "--set", "model.fusion=stack"])
+    shown = capsys.readouterr().out
+    lines = [line for line in shown.splitlines() if not line.startswith("#")]
+    assert "train.lr=0.002" in lines and "model.fusion=stack" in lines and len(lines) > 60
+    train.main(["--show-config"] + [a for line in lines for a in ("--set", line)])
+    assert capsys.readouterr().out == shown

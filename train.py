@@ -1,0 +1,754 @@
+"""Training MapExpert: clip training with tracking, the optimiser and schedule, checkpoints, DDP and
+the command line.
+
+Paper: "MapExpert", Appendix "Hyper-parameters"; the rest follows MapTracker, whose settings the
+paper says it adopts ("We follow the majority of the settings from MapTracker"); facts in
+shared/reference/anchors.md, sections 2.1 and 3. The losses of Eq. 11, the track-aware matching
+and the loss of a clip are in losses.py; their weights and hyper-parameters are TrainConfig's.
+
+Clips (MapTracker-style streaming training): every sample is a clip of T consecutive frames,
+run in order by losses.ClipLoss with the model's State carried from frame to frame and detached
+in between. One optimiser step per batch of clips: AdamW, gradient clipping (the paper's "norm
+2.0 (maximum norm is 35)" read as an L2 norm clipped at 35, mmcv's norm_type=2, max_norm=35),
+cosine schedule after a linear warm-up.
+
+Run `python train.py --help`; the main command is `python train.py --preset toy --minutes 20`.
+"""
+from __future__ import annotations
+
+import argparse
+import ast
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import random
+import signal
+import sys
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import Tensor, nn
+
+from data import ClipDataset
+from losses import PARTS, ClipLoss
+from mapexpert import MapExpert, ModelConfig, get_config
+from toy_world import ToyConfig, ToyWorld
+
+# --------------------------------------------------------------------------- configuration
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation, loss weights and bookkeeping. Sources: the paper's "Hyper-parameters" and
+    "Loss" appendix, MapTracker's losses (reference/anchors.md 2.1, 3); "project" = this project's
+    choice; * = the StreamMapNet/MapTracker optimiser configs as recalled, not in reference/."""
+
+    # optimiser and schedule (paper: AdamW, grad clip, cosine with a 500-step linear warm-up)
+    batch_size: int = 4            # clips per process and micro-batch (MapTracker stage 3: 4 per GPU)
+    accum_steps: int = 1           # micro-batches per optimiser step (the paper needs large batches)
+    lr: float = 5e-4               # AdamW peak learning rate (StreamMapNet/MapTracker configs*)
+    weight_decay: float = 0.01     # AdamW weight decay (StreamMapNet/MapTracker configs*)
+    grad_clip: float = 35.0        # max L2 norm of the gradient: the paper's "norm 2.0 (max norm 35)"
+    total_steps: int = 20000       # length of the cosine schedule (project; fitted to --minutes)
+    warmup_steps: int = 500        # linear warm-up steps (paper)
+    warmup_ratio: float = 1 / 3    # lr at step 0 as a fraction of lr (StreamMapNet/MapTracker configs*)
+    min_lr_ratio: float = 3e-3     # cosine floor as a fraction of lr (StreamMapNet/MapTracker configs*)
+    seed: int = 0                  # seeds parameters, data order and every random draw
+    # Eq. 11 weights and the loss hyper-parameters
+    cls_weight: float = 5.0        # beta_1, focal classification (MapTracker FocalLoss 5.0)
+    reg_weight: float = 50.0       # beta_2, smooth-L1 polyline regression (MapTracker LinesL1Loss 50.0)
+    seg_weight: float = 10.0       # beta_3, focal BEV segmentation (MapTracker MaskFocalLoss 10.0)
+    dice_weight: float = 1.0       # dice BEV segmentation beside the focal one (MapTracker MaskDiceLoss 1.0)
+    balance_weight: float = 1.0    # beta_4, expert balance loss (project; alpha below sets its scale)
+    balance_alpha: float = 0.01    # alpha of Eq. 8 (the paper gives none; Switch Transformer's 0.01)
+    slice_weight: float = 1.0      # factor on the slice branch's cls + reg loss (project)
+    focal_alpha: float = 0.25      # focal loss alpha (MapTracker)
+    focal_gamma: float = 2.0       # focal loss gamma (MapTracker)
+    reg_beta: float = 0.01         # smooth-L1 beta on normalised points (MapTracker LinesL1Loss)
+    cost_cls: float = 5.0          # matching cost weight of the focal term (MapTracker FocalLossCost)
+    cost_reg: float = 50.0         # matching cost weight of the smooth-L1 term (MapTracker LinesL1Cost)
+    # bookkeeping
+    log_every: int = 10            # steps between progress lines / JSONL records
+    ckpt_every: int = 500          # steps between checkpoints (one is always written at the end)
+    num_workers: int = 0           # DataLoader worker processes (0: load in the training process)
+
+    def __post_init__(self):
+        for name in ("batch_size", "accum_steps", "total_steps", "log_every", "ckpt_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("lr", "grad_clip"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.warmup_steps < 0 or self.num_workers < 0:
+            raise ValueError("TrainConfig.warmup_steps and num_workers must be >= 0")
+        if not (0 < self.warmup_ratio <= 1 and 0 <= self.min_lr_ratio <= 1):
+            raise ValueError("TrainConfig.warmup_ratio must be in (0, 1] and min_lr_ratio in [0, 1]")
+
+
+TRAIN_PRESETS = {
+    # CPU toy world: small batches, a short warm-up and a higher lr for a from-scratch tiny model
+    "toy": dict(batch_size=2, lr=1e-3, total_steps=3000, warmup_steps=100, log_every=10, ckpt_every=200,
+                num_workers=1),     # one worker renders the next clips while the other core trains
+    "nuscenes": dict(),    # the MapTracker/paper defaults above
+    "av2": dict(),
+}
+
+
+# --------------------------------------------------------------------------- run configuration
+
+
+@dataclass
+class DataConfig:
+    """Where the clips come from; the toy world's own settings are toy_world.ToyConfig."""
+
+    source: str = "toy"               # toy | nuscenes | av2
+    dataroot: str = ""                # real data: the dataset folder
+    version: str = "v1.0-trainval"    # nuScenes version folder (v1.0-mini for a small try)
+    split: str = "original"           # real data: "original" scene lists or StreamMapNet's "geo" split
+    clip_len: int = 3                 # frames per training clip, in order (MapTracker trains on 5)
+    clip_stride: int = 1              # frames between the starts of two training clips
+
+    def __post_init__(self):
+        if self.source not in DATA_SOURCES:
+            raise ValueError(f"DataConfig.source: unknown data source {self.source!r}; one of {DATA_SOURCES}")
+        if self.split not in ("original", "geo"):
+            raise ValueError(f"DataConfig.split must be 'original' or 'geo', got {self.split!r}")
+        if self.source != "toy" and not self.dataroot:
+            raise ValueError(f"DataConfig.dataroot: --data {self.source} needs --dataroot PATH")
+        if self.clip_len < 1 or self.clip_stride < 1:
+            raise ValueError("DataConfig.clip_len and clip_stride must be >= 1")
+
+
+DATA_SOURCES = ("toy", "nuscenes", "av2")
+DATA_PRESETS = {"toy": dict(clip_len=3), "nuscenes": dict(source="nuscenes", clip_len=5),
+                "av2": dict(source="av2", clip_len=5)}
+
+
+@dataclass
+class RunConfig:
+    """Everything a run is made of: the sections of `--set SECTION.FIELD=VALUE`."""
+
+    preset: str
+    model: ModelConfig
+    data: DataConfig
+    toy: ToyConfig     # the toy world's settings (used when data.source == "toy")
+    train: TrainConfig
+
+    def sections(self) -> dict:
+        return {"model": self.model, "data": self.data, "toy": self.toy, "train": self.train}
+
+    def to_dict(self) -> dict:
+        return {"preset": self.preset, **{k: asdict(v) for k, v in self.sections().items()}}
+
+
+def make_config(preset: str, sets: list[str] = (), **data_fields) -> RunConfig:
+    """The named preset of every section, then `data_fields` (the --data/--dataroot/... flags),
+    then the `--set SECTION.FIELD=VALUE` overrides (SECTION may be left out when FIELD is unique)."""
+    if preset not in TRAIN_PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; presets: {sorted(TRAIN_PRESETS)}")
+    classes = {"model": ModelConfig, "data": DataConfig, "toy": ToyConfig, "train": TrainConfig}
+    values = {"model": {}, "data": {**DATA_PRESETS[preset], **data_fields}, "toy": {},
+              "train": dict(TRAIN_PRESETS[preset])}
+    for item in sets:
+        key, eq, text = item.partition("=")
+        section, _, name = key.strip().rpartition(".")
+        owners = [s for s, c in classes.items() if name in {f.name for f in fields(c)}]
+        if not eq or not name:
+            raise ValueError(f"--set {item!r}: expected SECTION.FIELD=VALUE, e.g. train.lr=1e-3")
+        if section and section not in classes:
+            raise ValueError(f"--set {item!r}: unknown section {section!r}; sections: {sorted(classes)}")
+        if not section:
+            if len(owners) != 1:
+                raise ValueError(f"--set {item!r}: field {name!r} is in {owners or 'no section'}; "
+                                 f"write SECTION.{name}=... with SECTION one of {sorted(classes)}")
+            section = owners[0]
+        if section not in owners:
+            raise ValueError(f"--set {item!r}: {classes[section].__name__} has no field {name!r}; fields: "
+                             f"{sorted(f.name for f in fields(classes[section]))}")
+        field = next(f for f in fields(classes[section]) if f.name == name)
+        values[section][name] = _parse_value(item, text, field, classes[section])
+    model, data = get_config(preset, **values["model"]), DataConfig(**values["data"])
+    toy = values["toy"]
+    for name in ("roi", "image_size", "seg_shape"):               # the toy world renders what the model reads
+        if name in toy and tuple(toy[name]) != getattr(model, name):
+            raise ValueError(f"toy.{name}={toy[name]!r} differs from model.{name}={getattr(model, name)!r}; "
+                             f"set model.{name} (the toy world follows it)")
+        toy[name] = getattr(model, name)
+    if toy.setdefault("clip_len", data.clip_len) != data.clip_len:
+        raise ValueError(f"toy.clip_len={toy['clip_len']} differs from data.clip_len={data.clip_len}; "
+                         f"set data.clip_len")
+    toy = ToyConfig(**toy)
+    if data.source == "toy" and len(toy.cameras) != model.num_cams:
+        raise ValueError(f"model.num_cams={model.num_cams} but the toy world has {len(toy.cameras)} cameras "
+                         f"(toy.cameras={toy.cameras})")
+    return RunConfig(preset, model, data, toy, TrainConfig(**values["train"]))
+
+
+def _parse_value(item: str, text: str, f: dataclasses.Field, cls: type):
+    """A --set value as a Python literal, checked against the field's default's type."""
+    default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+    try:
+        value = ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        value = text                                                   # a bare word is a string
+    if isinstance(default, bool):
+        value = {"true": True, "false": False}.get(str(value).lower(), value)
+        ok = isinstance(value, bool)
+    elif isinstance(default, int):
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif isinstance(default, float):
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        value = float(value) if ok else value
+    elif isinstance(default, tuple):
+        ok = isinstance(value, (tuple, list))
+        value = tuple(value) if ok else value
+    elif isinstance(default, str):
+        ok, value = True, value if isinstance(value, str) else text
+    else:
+        ok = True
+    if not ok:
+        raise ValueError(f"--set {item!r}: {cls.__name__}.{f.name} is {type(default).__name__} "
+                         f"(default {default!r}), got {text!r}")
+    return value
+
+
+def config_from_dict(d: dict) -> RunConfig:
+    """Rebuild a RunConfig from a checkpoint's dictionaries (ValueError when they do not fit)."""
+    try:
+        return RunConfig(d["preset"], ModelConfig(**d["model"]), DataConfig(**d["data"]),
+                         ToyConfig(**d["toy"]), TrainConfig(**d["train"]))
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"its configuration does not fit this code ({type(e).__name__}: {e})") from e
+
+
+def config_differences(a: RunConfig, b: RunConfig) -> list[str]:
+    """'section.field: a != b' for every field where the two runs differ."""
+    da, db = a.to_dict(), b.to_dict()
+    out = [f"preset: {da['preset']!r} != {db['preset']!r}"] if da["preset"] != db["preset"] else []
+    for s in ("model", "data", "toy", "train"):
+        out += [f"{s}.{k}: {da[s][k]!r} != {db[s].get(k)!r}" for k in da[s] if da[s][k] != db[s].get(k)]
+    return out
+
+
+# --------------------------------------------------------------------------- data
+
+
+def make_dataset(cfg: RunConfig, subset: str):
+    """The ClipDataset of subset "train" | "val" of the configured source."""
+    dc, mc = cfg.data, cfg.model
+    if dc.source == "toy":
+        source = ToyWorld(cfg.toy, split=subset)
+    elif dc.source == "nuscenes":
+        import nuscenes
+        source = nuscenes.make_source(dc.dataroot, subset=subset, split=dc.split, version=dc.version,
+                                      roi=mc.roi, image_size=mc.image_size)
+    else:
+        import argoverse2
+        source = argoverse2.make_source(dc.dataroot, subset=subset, split=dc.split, roi=mc.roi,
+                                        image_size=mc.image_size)
+    return ClipDataset(source, dc.clip_len, mc.roi, mc.seg_shape, stride=dc.clip_stride)
+
+
+class StepBatches(torch.utils.data.Sampler):
+    """The clip indices of one process for steps start, start + 1, ...: a pure function of the step,
+    so a resumed run sees exactly the clips a straight run would.
+
+    The clip stream visits epoch e in the order randperm(n, seed + e); step s takes the next
+    G = batch * accum * world clips, micro-batch m of process r the slice (m * world + r) * batch.
+    """
+
+    def __init__(self, n: int, batch: int, accum: int, rank: int, world: int, seed: int, start: int):
+        self.n, self.batch, self.accum, self.rank, self.world = n, batch, accum, rank, world
+        self.seed, self.start, self._perms = seed, start, {}
+
+    def clip(self, position: int) -> int:
+        epoch = position // self.n
+        if epoch not in self._perms:
+            gen = torch.Generator().manual_seed(self.seed + epoch)
+            self._perms = {epoch: torch.randperm(self.n, generator=gen)}
+        return int(self._perms[epoch][position % self.n])
+
+    def __iter__(self):
+        G, step = self.batch * self.accum * self.world, self.start
+        while True:
+            for m in range(self.accum):
+                first = step * G + (m * self.world + self.rank) * self.batch
+                yield [self.clip(first + j) for j in range(self.batch)]
+            step += 1
+
+
+# --------------------------------------------------------------------------- schedule, RNG, checkpoints
+
+
+class WarmupCosine:
+    """The lr factor of a step (paper: cosine annealing with a linear warm-up over 500 steps):
+    warmup_ratio -> 1 linearly over the warm-up, then a cosine from 1 to min_ratio at `total`.
+    An object (not a lambda) so LambdaLR's state_dict keeps its numbers."""
+
+    def __init__(self, warmup: int, total: int, warmup_ratio: float, min_ratio: float):
+        self.warmup, self.total, self.warmup_ratio, self.min_ratio = warmup, total, warmup_ratio, min_ratio
+
+    def __call__(self, step: int) -> float:
+        if step < self.warmup:
+            return self.warmup_ratio + (1 - self.warmup_ratio) * step / self.warmup
+        done = min(1.0, (step - self.warmup) / max(1, self.total - self.warmup))
+        return self.min_ratio + (1 - self.min_ratio) * 0.5 * (1 + math.cos(math.pi * done))
+
+
+def rng_state() -> dict:
+    """This process's random generators (torch, CUDA, numpy, Python), as plain tensors and tuples."""
+    kind, keys, pos, has_gauss, gauss = np.random.get_state()
+    return {"torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+            "numpy": (kind, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, gauss),
+            "python": random.getstate()}
+
+
+def set_rng_state(s: dict) -> None:
+    torch.set_rng_state(s["torch"])
+    if s["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(s["cuda"])
+    kind, keys, pos, has_gauss, gauss = s["numpy"]
+    np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, gauss))
+    random.setstate(s["python"])
+
+
+CKPT_FORMAT = "mapexpert-train-1"
+CKPT_KEYS = ("format", "preset", "model", "model_cfg", "data_cfg", "train_cfg", "optimizer", "scheduler",
+             "step", "rng", "world_size")
+
+
+def save_checkpoint(path: Path, cfg: RunConfig, model: nn.Module, optimizer, scheduler, step: int,
+                    rank: int, world: int) -> None:
+    """Every process's RNG state to rank 0, which writes atomically: a temporary file beside `path`,
+    flushed to disk, then renamed over it (a crash leaves the previous checkpoint whole)."""
+    rngs = [None] * world
+    if world > 1:
+        dist.all_gather_object(rngs, rng_state())
+    else:
+        rngs = [rng_state()]
+    if rank != 0:
+        return
+    ckpt = {"format": CKPT_FORMAT, "preset": cfg.preset, "model": model.state_dict(),
+            "model_cfg": asdict(cfg.model), "data_cfg": {"data": asdict(cfg.data), "toy": asdict(cfg.toy)},
+            "train_cfg": asdict(cfg.train), "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(), "step": step, "rng": rngs, "world_size": world}
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        torch.save(ckpt, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path, expect: RunConfig | None = None) -> dict:
+    """Read and check a checkpoint written by train.py; nothing on disk is changed.
+
+    Returns the checkpoint dict (keys CKPT_KEYS) plus "config", the RunConfig it was trained with.
+    expect: when given, a run configuration the checkpoint must equal (resuming), else ValueError
+    listing the differing fields. FileNotFoundError / ValueError name the path and the problem.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path}: no such file")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:                      # truncated, not a torch file, unpickling refused, ...
+        raise ValueError(f"checkpoint {path}: cannot be read, the file is corrupt or not a checkpoint "
+                         f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from e
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CKPT_FORMAT:
+        raise ValueError(f"checkpoint {path}: not a {CKPT_FORMAT} checkpoint written by train.py")
+    missing = [k for k in CKPT_KEYS if k not in ckpt]
+    if missing:
+        raise ValueError(f"checkpoint {path}: incomplete, missing {missing}")
+    try:
+        ckpt["config"] = config_from_dict({"preset": ckpt["preset"], "model": ckpt["model_cfg"],
+                                           "data": ckpt["data_cfg"]["data"], "toy": ckpt["data_cfg"]["toy"],
+                                           "train": ckpt["train_cfg"]})
+    except ValueError as e:
+        raise ValueError(f"checkpoint {path}: {e}") from e
+    if expect is not None:
+        diff = config_differences(ckpt["config"], expect)
+        if diff:
+            raise ValueError(f"checkpoint {path} is from another configuration (checkpoint != requested): "
+                             + "; ".join(diff))
+    return ckpt
+
+
+def load_model(path, device="cpu") -> tuple[nn.Module, dict]:
+    """The MapExpert of a checkpoint, in eval mode on `device`, and the checkpoint (load_checkpoint)."""
+    ckpt = load_checkpoint(path)
+    model = MapExpert(ckpt["config"].model)
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as e:
+        raise ValueError(f"checkpoint {path}: its weights do not fit the model of its own configuration "
+                         f"({str(e).splitlines()[0]})") from e
+    return model.to(device).eval(), ckpt
+
+
+# --------------------------------------------------------------------------- training
+
+
+def init_distributed(device: str) -> tuple[int, int, torch.device]:
+    """(rank, world size, device); joins the torchrun process group (nccl on CUDA, gloo on CPU)."""
+    if device not in ("auto", "cpu", "cuda"):
+        raise ValueError(f"--device must be auto, cpu or cuda, got {device!r}")
+    cuda = device == "cuda" or (device == "auto" and torch.cuda.is_available())
+    if cuda and not torch.cuda.is_available():
+        raise ValueError("--device cuda: no CUDA device is available")
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank, local = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
+    dev = torch.device("cuda", local) if cuda else torch.device("cpu")
+    if cuda:
+        torch.cuda.set_device(dev)
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if cuda else "gloo")
+    return rank, world, dev
+
+
+def all_sum(x: Tensor) -> Tensor:
+    """Sum over the processes (identity in a single process)."""
+    if dist.is_initialized():
+        dist.all_reduce(x)
+    return x
+
+
+class Progress:
+    """Progress lines (loss parts, lr, steps/s, ETA) on rank 0 and the JSONL log; each record holds
+    the means over the steps since the previous one (smoother than one step of a small batch)."""
+
+    def __init__(self, out: Path, rank: int):
+        self.log = out / "train.jsonl"
+        self.rank, self.t0, self.s0 = rank, time.time(), None
+        self.sum, self.n = torch.zeros(len(PARTS) + 1, dtype=torch.float64), 0
+
+    def add(self, parts: Tensor, grad_norm: float) -> None:
+        """One step's loss parts (5,) and gradient norm."""
+        self.sum += torch.cat([parts.detach().double().cpu(), torch.tensor([grad_norm], dtype=torch.float64)])
+        self.n += 1
+
+    def record(self, step: int, end_step: int, deadline: float | None, lr: float) -> None:
+        now = time.time()
+        if self.s0 is None:                       # rates from the first logged step on (skips start-up)
+            self.s0, self.t_s0 = step, now
+        rate = (step - self.s0) / max(now - self.t_s0, 1e-9)
+        left = (end_step - step) / rate if rate > 0 else math.inf
+        if deadline is not None:
+            left = min(left, max(0.0, deadline - now))
+        mean = (self.sum / max(self.n, 1)).tolist()
+        parts, grad_norm = dict(zip(PARTS, mean[:-1], strict=True)), mean[-1]
+        self.sum.zero_()
+        self.n = 0
+        if self.rank != 0:
+            return
+        rec = {"step": step, "loss": sum(parts.values()), **parts, "lr": lr, "grad_norm": grad_norm,
+               "steps_per_s": rate, "elapsed_s": now - self.t0}
+        with open(self.log, "a") as f:
+            f.write(json.dumps(rec) + "\n")
+        terms = " ".join(f"{k} {v:.3f}" for k, v in parts.items())
+        eta = "?" if math.isinf(left) else f"{int(left // 60)}m{int(left % 60):02d}s"
+        print(f"step {step}/{end_step} | loss {rec['loss']:.4f} ({terms}) | lr {lr:.2e} | "
+              f"|g| {grad_norm:.2f} | {rate:.2f} steps/s | ETA {eta}", flush=True)
+
+
+def plot_curves(log: Path, png: Path) -> None:
+    """The loss and its Eq. 11 terms against the step, from the JSONL log (resumed runs included)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    recs = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    if not recs:
+        return
+    fig, ax = plt.subplots(figsize=(7, 4))
+    steps = [r["step"] for r in recs]
+    for key in ("loss", *PARTS):
+        ax.plot(steps, [max(r[key], 1e-6) for r in recs], label=key, lw=2 if key == "loss" else 1)
+    ax.set(xlabel="step", ylabel="loss (weighted Eq. 11 terms)", yscale="log", title="MapExpert training")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
+
+
+def _ignore_sigint(worker_id: int) -> None:
+    """DataLoader workers leave Ctrl-C to the training process, which saves before it stops."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+class _Interrupt:
+    """SIGINT sets a flag checked between steps (the run then saves and stops); a second one aborts."""
+
+    def __init__(self):
+        self.flag = False
+
+    def __enter__(self):
+        self.old = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        if self.flag:
+            raise KeyboardInterrupt
+        self.flag = True
+        print("\ninterrupt: finishing this step, then saving a checkpoint (again to abort)", flush=True)
+
+    def __exit__(self, *exc):
+        signal.signal(signal.SIGINT, self.old)
+
+
+FIT_AFTER = 10      # with --minutes, steps timed before the schedule is fitted to the budget
+
+
+def train_step(engine: nn.Module, model: nn.Module, optimizer, micro: list, world: int, dev: torch.device,
+               grad_clip: float) -> tuple[Tensor, bool, float]:
+    """Gradients of one optimiser step over its micro-batches (DDP synchronises on the last one),
+    clipped to grad_clip. The cls/reg normaliser of each frame is the mean number of ground-truth
+    elements per micro-batch over all processes, so any split of a global batch into processes
+    and micro-batches gives the gradient of the whole batch (DETR's num_boxes).
+
+    micro: data.Batch list. Returns (parts (5,) this process's mean, loss finite?, gradient norm).
+    """
+    counts = all_sum(torch.stack([b.gt_mask.sum((0, 2)) for b in micro]).sum(0).double().to(dev))
+    num_pos = (counts / (world * len(micro))).clamp_min(1.0).float()          # (T,)
+    optimizer.zero_grad(set_to_none=True)
+    parts, finite = torch.zeros(len(PARTS), device=dev), True
+    for m, b in enumerate(micro):
+        with engine.no_sync() if world > 1 and m < len(micro) - 1 else contextlib.nullcontext():
+            loss, p = engine(b.to(dev), num_pos)
+            (loss / len(micro)).backward()
+        parts += p / len(micro)
+        finite &= bool(torch.isfinite(loss))
+    return parts, finite, float(torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip))
+
+
+def train(cfg: RunConfig, out_dir, *, steps: int | None = None, minutes: float | None = None,
+          resume=None, device: str = "auto", evaluate: bool = True, fit_schedule: bool = False,
+          threads: int | None = None) -> dict:
+    """Train (or resume) on clips, then evaluate on the validation scenes (rank 0).
+
+    steps / minutes: budgets of this invocation (stop after that many more steps / minutes);
+    the run also stops at cfg.train.total_steps, the schedule's end. fit_schedule: set total_steps
+    from the speed of the first FIT_AFTER steps so that the schedule ends with the time budget.
+    resume: a checkpoint to continue from exactly; its configuration is used, and `cfg` (when not
+    None) must equal it. threads: torch CPU threads per process; None shares the cores out among
+    the processes and their DataLoader workers (oversubscribed cores slow torch down many times).
+    Returns {"step", "loss", "checkpoint", "eval"}.
+    """
+    from torch.nn.parallel import DistributedDataParallel
+
+    out = Path(out_dir)
+    ckpt_path = out / "ckpt.pt"
+    ck = None
+    if resume is not None:                                          # every check before any write
+        ck = load_checkpoint(resume, expect=cfg)
+        cfg, fit_schedule = ck["config"], False
+    if ckpt_path.exists() and not (resume is not None and ckpt_path.samefile(resume)):
+        raise FileExistsError(f"{ckpt_path} exists: continue with --resume {ckpt_path} or use another --out")
+    if (steps is not None and steps < 1) or (minutes is not None and not minutes > 0):
+        raise ValueError(f"--steps must be >= 1 and --minutes > 0, got steps={steps}, minutes={minutes}")
+    tc = cfg.train
+    rank, world, dev = init_distributed(device)
+    if threads is None and dev.type == "cpu":
+        threads = max(1, len(os.sched_getaffinity(0)) // (world * (1 + tc.num_workers)))
+    if threads:
+        torch.set_num_threads(threads)
+    loader = None
+    try:
+        dataset = make_dataset(cfg, "train")
+        torch.manual_seed(tc.seed)
+        np.random.seed(tc.seed)
+        random.seed(tc.seed)
+        model = MapExpert(cfg.model).to(dev)
+        optimizer = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+        scheduler = torch.optim.lr_scheduler.LambdaLR(
+            optimizer, WarmupCosine(tc.warmup_steps, tc.total_steps, tc.warmup_ratio, tc.min_lr_ratio))
+        step = 0
+        if ck is not None:
+            model.load_state_dict(ck["model"])
+            optimizer.load_state_dict(ck["optimizer"])
+            scheduler.load_state_dict(ck["scheduler"])
+            step = ck["step"]
+        sampler = StepBatches(len(dataset), tc.batch_size, tc.accum_steps, rank, world, tc.seed, step)
+        loader = iter(torch.utils.data.DataLoader(dataset, batch_sampler=sampler, collate_fn=dataset.collate,
+                                                  num_workers=tc.num_workers, worker_init_fn=_ignore_sigint,
+                                                  generator=torch.Generator().manual_seed(tc.seed)))
+        if ck is not None:
+            if ck["world_size"] != world and rank == 0:
+                print(f"note: the checkpoint was written by {ck['world_size']} processes, this run has "
+                      f"{world}: the data order and random draws differ from an uninterrupted run")
+            set_rng_state(ck["rng"][rank % len(ck["rng"])])
+        else:
+            torch.manual_seed(tc.seed + 1 + rank)                   # per-process draws (router jitter)
+        engine = ClipLoss(model, tc, cfg.model.roi)
+        if world > 1:   # unused parameters: experts without tokens, track heads before the first track
+            engine = DistributedDataParallel(engine, find_unused_parameters=True)   # inputs moved by us
+        if rank == 0:
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1) + "\n")
+            print(f"training {cfg.preset}: {len(dataset)} clips of {cfg.data.clip_len} frames, "
+                  f"{sum(p.numel() for p in model.parameters()):,} parameters, {world} process(es) on {dev}, "
+                  f"global batch {tc.batch_size * tc.accum_steps * world}, step {step} of {tc.total_steps}"
+                  + (f", --steps {steps}" if steps else "") + (f", --minutes {minutes:g}" if minutes else ""))
+        if rank == 0 and tc.total_steps <= tc.warmup_steps:
+            print(f"note: the schedule ({tc.total_steps} steps) is no longer than the warm-up "
+                  f"({tc.warmup_steps}): the lr never reaches train.lr={tc.lr:g}")
+        model.train()
+        progress = Progress(out, rank)
+        t_start = time.time()
+        deadline = t_start + 60 * minutes if minutes else None
+        stop_at = min(tc.total_steps, step + steps) if steps else tc.total_steps
+        saved, fit_from = (ck["step"] if ck else None), None
+        loss = math.nan
+        with _Interrupt() as interrupt:
+            while step < stop_at:
+                micro = [next(loader) for _ in range(tc.accum_steps)]
+                parts, finite, grad_norm = train_step(engine, model, optimizer, micro, world, dev,
+                                                      tc.grad_clip)
+                timeout = rank == 0 and deadline is not None and time.time() >= deadline
+                flags = torch.tensor([not finite, interrupt.flag, timeout], dtype=parts.dtype, device=dev)
+                stats = all_sum(torch.cat([parts, flags]))        # one exchange: mean loss parts, any flag
+                parts, loss = stats[:len(PARTS)] / world, float(stats[:len(PARTS)].sum() / world)
+                nonfinite, interrupted, timeout = (bool(f > 0) for f in stats[len(PARTS):])
+                if nonfinite or not math.isfinite(grad_norm):
+                    terms = ", ".join(f"{k}={v:.4g}" for k, v in zip(PARTS, parts.tolist(), strict=True))
+                    last = f"the last good checkpoint is {ckpt_path} (step {saved})" if saved is not None \
+                        else "no checkpoint was written yet"
+                    raise FloatingPointError(
+                        f"non-finite loss or gradient at step {step + 1} (loss {loss:.4g}: {terms}; "
+                        f"gradient norm {grad_norm:.4g}); stopped without saving, {last}. "
+                        f"Try a lower --set train.lr=...")
+                optimizer.step()
+                scheduler.step()
+                step += 1
+                if fit_schedule and step == sampler.start + 1:
+                    fit_from = time.time()
+                if fit_schedule and deadline is not None and step == sampler.start + 1 + FIT_AFTER:
+                    rate = torch.tensor([FIT_AFTER / (time.time() - fit_from)], dtype=torch.float64,
+                                        device=dev)
+                    if world > 1:
+                        dist.broadcast(rate, 0)
+                    tc.total_steps = max(step + 1, step + int(0.97 * float(rate) * (deadline - time.time())))
+                    scheduler.lr_lambdas[0].total = tc.total_steps
+                    stop_at = tc.total_steps
+                    if rank == 0:
+                        print(f"schedule fitted to --minutes {minutes:g}: {float(rate):.2f} steps/s -> "
+                              f"train.total_steps={tc.total_steps}", flush=True)
+                progress.add(parts, grad_norm)
+                if step % tc.log_every == 0 or step == stop_at or step == sampler.start + 1:
+                    progress.record(step, stop_at, deadline, scheduler.get_last_lr()[0])
+                stop = interrupted or timeout
+                if step % tc.ckpt_every == 0 or step == stop_at or stop:
+                    save_checkpoint(ckpt_path, cfg, model, optimizer, scheduler, step, rank, world)
+                    saved = step
+                if stop:
+                    if rank == 0:
+                        why = "interrupted" if interrupted else f"--minutes {minutes:g} used"
+                        print(f"{why} at step {step}; checkpoint {ckpt_path}; "
+                              f"continue with --resume {ckpt_path}")
+                    break
+        loader = None                                               # stops the DataLoader workers
+        if rank == 0:
+            plot_curves(out / "train.jsonl", out / "loss.png")
+            print(f"trained to step {step} in {time.time() - t_start:.0f} s; checkpoint {ckpt_path}, "
+                  f"log {out / 'train.jsonl'}, curves {out / 'loss.png'}")
+        result = {"step": step, "loss": loss, "checkpoint": str(ckpt_path), "eval": None}
+        if evaluate and rank == 0:
+            result["eval"] = run_evaluation(ckpt_path, out / "eval", dev)
+        return result
+    finally:
+        loader = None           # now, not when a traceback holding this frame is freed  # noqa: F841
+        if world > 1 and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def run_evaluation(ckpt_path: Path, out: Path, device: torch.device) -> dict:
+    """Evaluate a checkpoint on the validation scenes and write the figures (eval.py)."""
+    import eval as evaluation  # imported here: eval.py imports this module (load_model)
+
+    return evaluation.evaluate_checkpoint(ckpt_path, out, device=str(device))
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def main(argv=None) -> dict | None:
+    p = argparse.ArgumentParser(
+        description="Train MapExpert on clips (Eq. 11 losses, track-aware matching), then evaluate it on "
+                    "the validation scenes and draw the figures.",
+        epilog="examples:\n"
+               "  python train.py --preset toy --minutes 20 --out runs/toy       # the main job (CPU)\n"
+               "  python train.py --preset toy --steps 200 --set model.use_experts=false "
+               "--set model.fusion=none  # baseline\n"
+               "  python train.py --resume runs/toy/ckpt.pt --steps 500          # continue exactly\n"
+               "  torchrun --nproc_per_node 2 train.py --preset toy --steps 500 --out runs/ddp\n"
+               "  python train.py --preset nuscenes --data nuscenes --dataroot /data/nuscenes "
+               "--version v1.0-mini",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", default=None, help="configuration preset of every section: "
+                   f"{sorted(TRAIN_PRESETS)} (default toy; on --resume the checkpoint's)")
+    p.add_argument("--data", default=None, choices=DATA_SOURCES, help="data source (default: the preset's)")
+    p.add_argument("--dataroot", default=None, help="dataset folder for nuscenes / av2")
+    p.add_argument("--version", default=None,
+                   help="nuScenes version folder, e.g. v1.0-mini (default v1.0-trainval)")
+    p.add_argument("--split", default=None, choices=("original", "geo"),
+                   help="real data: official scene lists or StreamMapNet's geographic split")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="override a field of a config section (model, data, toy, train), repeatable, "
+                        "e.g. --set train.lr=1e-3 --set model.decoder_layers=2 (--show-config lists them)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="train at most this many more steps (a fresh run's schedule is then this long)")
+    p.add_argument("--minutes", type=float, default=None,
+                   help="train at most this many minutes (a fresh run fits its schedule to them)")
+    p.add_argument("--out", default=None,
+                   help="run folder (default runs/<preset>; on --resume the checkpoint's folder)")
+    p.add_argument("--resume", default=None, metavar="CKPT", help="continue exactly from a checkpoint")
+    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"),
+                   help="default: auto (CUDA when there is one)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads per process (default: the cores shared out among the processes "
+                        "and their data workers)")
+    p.add_argument("--no-eval", action="store_true", help="skip the evaluation after training")
+    p.add_argument("--show-config", action="store_true", help="print the resolved configuration and exit")
+    args = p.parse_args(argv)
+    try:
+        return _run(args)
+    except (ValueError, FileNotFoundError, FileExistsError, FloatingPointError) as e:
+        sys.exit(f"error: {e}")
+
+
+def _run(args) -> dict | None:
+    """main() after parsing: resolve the configuration, then train."""
+    data_flags = {k: v for k, v in (("source", args.data), ("dataroot", args.dataroot),
+                                    ("version", args.version), ("split", args.split)) if v is not None}
+    customised = args.preset is not None or data_flags or args.sets
+    explicit_total = any(s.split("=")[0].strip() in ("train.total_steps", "total_steps") for s in args.sets)
+    cfg = None                                      # on --resume alone: the checkpoint's configuration
+    if customised or not args.resume:
+        cfg = make_config(args.preset or "toy", args.sets, **data_flags)
+        if args.resume and not explicit_total:      # compared with the checkpoint's, which fixes it
+            cfg.train.total_steps = load_checkpoint(args.resume)["config"].train.total_steps
+        elif not args.resume and not explicit_total and args.steps:
+            cfg.train.total_steps = args.steps      # a fresh --steps N run: its schedule is N steps long
+    if args.show_config:
+        shown = (cfg or load_checkpoint(args.resume)["config"]).to_dict()
+        print(f"# preset {shown.pop('preset')}; every line is a valid --set argument")
+        for section, values in shown.items():
+            for k, v in values.items():
+                print(f"{section}.{k}=" + (v if isinstance(v, str) else repr(v).replace(", ", ",")))
+        return None
+    out = args.out or (str(Path(args.resume).parent) if args.resume else f"runs/{cfg.preset}")
+    fit = bool(not args.resume and args.minutes and not args.steps and not explicit_total)
+    return train(cfg, out, steps=args.steps, minutes=args.minutes, resume=args.resume, device=args.device,
+                 evaluate=not args.no_eval, fit_schedule=fit, threads=args.threads)
+
+
+if __name__ == "__main__":
+    main()

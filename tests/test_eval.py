@@ -1,0 +1,315 @@
+"""eval.py against independent oracles: brute-force Chamfer loops, dense argmins, AP values
+worked out by hand (exact fractions), a hand-made track sequence for the consistency rule, and
+stand-ins for the model and the data source."""
+import math
+from fractions import Fraction
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+import eval as ev
+from data import Frame, MapElement, resample_polylines
+
+THR = ev.THRESHOLDS["60x30"]
+DIV = 1                                   # the class of the hand-made cases (divider)
+
+
+def hline(y, x0=-10.0, x1=10.0):
+    """A straight open polyline along x at height y: (2, 2)."""
+    return np.array([[x0, y], [x1, y]])
+
+
+def pred(y, score, track_id=-1, cls=DIV):
+    return {"cls": cls, "points": hline(y), "score": score, "track_id": track_id}
+
+
+def gt(y, iid=0, cls=DIV):
+    return MapElement(cls, hline(y), False, iid)
+
+
+def ap_of(preds, gts, thresholds=THR, cls=DIV):
+    """AP per threshold of one class."""
+    m = ev.chamfer_ap(preds, gts, thresholds)
+    return [m["AP"][ev.CLASSES[cls]][str(float(t))] for t in thresholds]
+
+
+# --------------------------------------------------------------------------- Chamfer
+
+def brute_chamfer(a, b):
+    """CD by plain loops: mean of the two directed mean nearest distances."""
+    a2b = sum(min(math.dist(p, q) for q in b) for p in a) / len(a)
+    b2a = sum(min(math.dist(p, q) for p in a) for q in b) / len(b)
+    return (a2b + b2a) / 2
+
+
+def dense_cd(a, b):
+    """CD of every pair of a (Na, n, 2) and b (Nb, n, 2), no pruning: (Na, Nb)."""
+    i, j = np.meshgrid(np.arange(len(a)), np.arange(len(b)), indexing="ij")
+    return ev.chamfer_pairs(a[i.ravel()], b[j.ravel()]).reshape(i.shape)
+
+
+def test_chamfer_equals_brute_force_and_is_symmetric():
+    rng = np.random.default_rng(1)
+    a = rng.uniform(-30, 30, (5, 12, 2))
+    b = a + rng.normal(0, 2, (5, 12, 2))
+    got = ev.chamfer_pairs(a, b)
+    np.testing.assert_allclose(got, [brute_chamfer(x, y) for x, y in zip(a, b, strict=True)], rtol=1e-12)
+    np.testing.assert_allclose(ev.chamfer_pairs(b, a), got, rtol=1e-12)
+    dense = dense_cd(a, b)
+    np.testing.assert_allclose(dense, [[brute_chamfer(x, y) for y in b] for x in a], rtol=1e-12)
+
+
+def test_chamfer_of_parallel_shift_and_of_reversal():
+    g = resample_polylines(hline(0.0)[None], ev.INTERP_NUM)
+    p = resample_polylines(hline(0.3)[None], ev.INTERP_NUM)
+    assert ev.chamfer_pairs(p, g)[0] == pytest.approx(0.3, abs=1e-12)   # every nearest is straight across
+    reversed_g = resample_polylines(hline(0.0)[::-1][None], ev.INTERP_NUM)   # the same points, other order;
+    assert ev.chamfer_pairs(reversed_g, g)[0] == pytest.approx(0.0, abs=1e-6)   # |a|^2+|b|^2-2ab: ~1e-8
+
+
+def test_nearest_gt_equals_dense_argmin():
+    """Pruned search == dense argmin (ties to the lower index) on the TP side of every threshold."""
+    rng = np.random.default_rng(2)
+    for thresholds in (THR, ev.THRESHOLDS["hard"]):
+        for _ in range(40):
+            n_g, n_p = rng.integers(1, 6), rng.integers(1, 9)
+            base = rng.uniform(-20, 20, (n_g, 1, 2)) + np.cumsum(rng.normal(0, 2, (n_g, 5, 2)), 1)
+            if n_g > 1 and rng.random() < 0.3:
+                base[1] = base[0]                          # two identical ground truths: a tie
+            g = resample_polylines(base, ev.INTERP_NUM)
+            src = rng.integers(0, n_g, n_p)
+            noise = rng.choice([0.02, 0.3, 1.0, 3.0], n_p)[:, None, None]
+            raw = base[src] + noise * rng.normal(0, 1, (n_p, 1, 2)) + 0.1 * rng.normal(0, 1, (n_p, 5, 2))
+            p = resample_polylines(np.where(rng.random((n_p, 1, 1)) < 0.5, raw, raw[:, ::-1]), ev.INTERP_NUM)
+            pg, gg = rng.integers(0, 2, n_p), rng.integers(0, 2, n_g)
+            j, d = ev.nearest_gt(p, g, pg, gg, thresholds)
+            dense = dense_cd(p, g)
+            for a in range(n_p):
+                same = np.flatnonzero(gg == pg[a])
+                if len(same) == 0 or dense[a, same].min() > max(thresholds):
+                    assert j[a] == -1 and np.isinf(d[a])
+                    continue
+                want = same[np.argmin(dense[a, same])]
+                assert j[a] == want
+                assert all((d[a] <= t) == (dense[a, want] <= t) for t in thresholds)
+
+
+# --------------------------------------------------------------------------- AP, hand-computed
+
+def test_perfect_predictions_give_ap_one_in_any_order_and_direction():
+    ring = np.array([[0, 0], [4, 0], [4, 6], [0, 6], [0, 0]], float)       # closed: repeats its start
+    gts = [MapElement(0, ring, True, 0), MapElement(1, hline(3.0), False, 1),
+           MapElement(2, np.array([[-20, -8], [0, -7], [20, -9]], float), False, 2)]
+    exact = [{"cls": e.cls, "points": e.points, "score": 0.9, "track_id": -1} for e in gts]
+    flipped = [{**p, "points": p["points"][::-1]} for p in exact]
+    # the ring from another vertex: another sampling of the same loop, CD <= half the spacing
+    shifted = [{**exact[0], "points": np.roll(ring[:-1], 2, axis=0)[[0, 1, 2, 3, 0]]}] + exact[1:]
+    for preds in (exact, flipped, shifted):
+        m = ev.chamfer_ap([preds, preds], [gts, gts], THR)
+        assert m["mAP"] == 1.0
+        assert all(m["AP"][c][str(t)] == 1.0 for c in ev.CLASSES for t in THR)
+
+
+def test_one_false_positive_ranked_first():
+    # ranking FP (0.9), TP (0.8) for 1 GT: precision 0, 1/2 at recall 0, 1 -> AP = 1 * 1/2
+    assert ap_of([[pred(10.0, 0.9), pred(0.1, 0.8)]], [[gt(0.0)]]) == [0.5, 0.5, 0.5]
+
+
+def test_a_duplicate_ranked_between_two_true_positives():
+    # GTs A (y 0), B (y 5); ranking TP_A (0.9), duplicate of A (0.8, FP), TP_B (0.7):
+    # recall 1/2, 1/2, 1; precision 1, 1/2, 2/3 -> AP = 1/2 * 1 + 1/2 * 2/3 = 5/6
+    preds = [[pred(0.1, 0.9), pred(-0.1, 0.8), pred(5.1, 0.7)]]
+    assert ap_of(preds, [[gt(0.0, 0), gt(5.0, 1)]]) == pytest.approx([5 / 6] * 3, abs=1e-12)
+
+
+def test_a_miss_caps_recall():
+    # 2 GTs, one found: recall tops at 1/2 with precision 1 -> AP = 1/2
+    assert ap_of([[pred(0.1, 0.9)]], [[gt(0.0, 0), gt(5.0, 1)]]) == [0.5, 0.5, 0.5]
+
+
+def test_a_prediction_is_never_rematched_to_its_second_nearest():
+    # GTs at y 0 and 1; p2 (y 0.4) is within every threshold of both, but its nearest (y 0) is
+    # taken by p1: FP. Ranking TP, FP with 2 GTs -> AP = 1/2 (re-matching would give 1).
+    assert ap_of([[pred(0.1, 0.9), pred(0.4, 0.8)]], [[gt(0.0, 0), gt(1.0, 1)]]) == [0.5, 0.5, 0.5]
+
+
+def test_ranking_over_frames_uses_the_precision_envelope():
+    # frame 0: TP (0.6); frame 1: FP (0.9), TP (0.5). Ranking FP, TP, TP over 2 GTs:
+    # precision 0, 1/2, 2/3 at recall 0, 1/2, 1; envelope lifts recall 1/2 to 2/3 -> AP = 2/3
+    preds = [[pred(0.0, 0.6)], [pred(10.0, 0.9), pred(0.0, 0.5)]]
+    assert ap_of(preds, [[gt(0.0)], [gt(0.0)]]) == pytest.approx([2 / 3] * 3, abs=1e-12)
+
+
+def test_thresholds_are_respected_just_inside_and_just_outside():
+    # a parallel shift by d has CD = d exactly; TP iff CD <= thr
+    for t in THR:
+        inside = ap_of([[pred(t - 1e-6, 0.9)]], [[gt(0.0)]])
+        outside = ap_of([[pred(t + 1e-6, 0.9)]], [[gt(0.0)]])
+        assert inside == [1.0 if t <= u else 0.0 for u in THR]
+        assert outside == [1.0 if t < u else 0.0 for u in THR]
+    hard = ev.chamfer_ap([[pred(0.3, 0.9)]], [[gt(0.0)]], ev.THRESHOLDS["hard"])
+    assert hard["AP"]["divider"] == {"0.2": 0.0, "0.5": 1.0, "1.0": 1.0, "mean": pytest.approx(2 / 3)}
+    # mAP: mean over thresholds, then over the 3 classes (the two without any GT score 0)
+    assert hard["mAP"] == pytest.approx(2 / 9)
+
+
+def test_bad_input_is_named():
+    with pytest.raises(ValueError, match="preds has 1 frames but gts has 2"):
+        ev.chamfer_ap([[]], [[], []])
+    with pytest.raises(ValueError, match=r"preds\[0\]\[0\]\['cls'\]"):
+        ev.chamfer_ap([[pred(0.0, 0.5, cls=5)]], [[]])
+    with pytest.raises(ValueError, match=r"preds\[0\]\[0\]\['points'\]"):
+        ev.chamfer_ap([[{**pred(0.0, 0.5), "points": np.zeros((1, 2))}]], [[]])
+    with pytest.raises(ValueError, match="thresholds"):
+        ev.chamfer_ap([[]], [[]], (0.5, -1.0))
+
+
+# --------------------------------------------------------------------------- tracking consistency
+
+def test_consistency_on_a_hand_made_track_sequence():
+    """Scene s1, GTs A (id 7, y 0) and B (id 8, y 5) in 4 frames; scene s2, A in 1 frame.
+    (track -> GT): f0 t1->A c, t2->B c | f1 t1->A c, t3->B i (B was t2's) | f2 t1->B i (t1 was
+    on A), t2->A i | f3 t1->A i (t1 also went to B), none->B i (B had others) | s2 t1->A c
+    (new scene). 9 TPs, 4 consistent. Ranked c i c i c i c i i over 9 GTs ->
+    cAP = (1 + 2/3 + 3/5 + 4/7) / 9."""
+    A, B = 0.0, 5.0
+    frames = [[(1, A, 0.95, "c"), (2, B, 0.85, "c")],
+              [(1, A, 0.75, "c"), (3, B, 0.90, "i")],
+              [(1, B, 0.80, "i"), (2, A, 0.70, "i")],
+              [(1, A, 0.60, "i"), (-1, B, 0.55, "i")],
+              [(1, A, 0.65, "c")]]
+    preds = [[pred(y + 0.05, s, t) for t, y, s, _ in f] for f in frames]
+    gts = [[gt(A, 7), gt(B, 8)]] * 4 + [[gt(A, 7)]]
+    scenes = ["s1"] * 4 + ["s2"]
+    m = ev.chamfer_ap(preds, gts, THR, scenes)
+    assert m["AP"]["divider"]["mean"] == 1.0                          # all 9 are plain TPs
+    assert m["consistency"] == {str(t): pytest.approx(4 / 9) for t in THR}
+    want = float((1 + Fraction(2, 3) + Fraction(3, 5) + Fraction(4, 7)) / 9)
+    assert m["cAP"]["divider"] == {**{str(t): pytest.approx(want) for t in THR}, "mean": pytest.approx(want)}
+    # the flags themselves, in input order
+    flat = [p for f in preds for p in f]
+    tp = np.ones(len(flat), bool)
+    frame = np.repeat(np.arange(len(frames)), [len(f) for f in frames])
+    keys = [(DIV, 7 if p["points"][0, 1] < 2.5 else 8) for p in flat]
+    ok = ev.consistent_tp(tp, frame, np.array([p["score"] for p in flat]),
+                          np.array([p["track_id"] for p in flat]), keys, scenes)
+    assert ok.tolist() == [c == "c" for f in frames for *_, c in f]
+
+
+# --------------------------------------------------------------------------- model output, evaluate
+
+def test_predictions_from_output_converts_and_filters():
+    logits = torch.tensor([[[0.0, 2.0, -1.0], [3.0, 0.0, 0.0], [9.0, 9.0, 9.0], [-2.0, -3.0, -1.0]]])
+    uv = torch.zeros(1, 4, 20, 2)
+    uv[0, :, :, 0] = torch.linspace(0, 1, 20)                          # u 0 -> x -30, u 1 -> x 30
+    uv[0, :, :, 1] = 0.75                                              # v 0.75 -> y 7.5
+    out = SimpleNamespace(layers=[{"logits": logits * 0, "points": uv * 0}, {"logits": logits, "points": uv}],
+                          query_mask=torch.tensor([[True, True, False, True]]),
+                          track_ids=torch.tensor([[5, -1, 7, 2]]))
+    got = ev.predictions_from_output(out, (60.0, 30.0))
+    assert [(p["cls"], p["track_id"]) for p in got] == [(0, -1), (1, 5), (2, 2)]     # by score, no padding
+    assert [p["score"] for p in got] == pytest.approx([1 / (1 + math.exp(-3)), 1 / (1 + math.exp(-2)),
+                                                      1 / (1 + math.exp(1))])
+    np.testing.assert_allclose(got[0]["points"][[0, -1]], [[-30.0, 7.5], [30.0, 7.5]], atol=1e-6)
+
+
+class ToySource:
+    """A FrameSource stand-in: 2 scenes of 3 frames, small blank images, fixed elements (one
+    reaching out of the ROI, one entirely outside it, so 3 per frame in the ROI)."""
+
+    def scenes(self):
+        return [("a", 3), ("b", 3)]
+
+    def frame(self, scene, index):
+        cam2ego = torch.eye(4, dtype=torch.float64)
+        cam2ego[:3, :3] = torch.tensor([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]])    # looks along +x
+        cam2ego[:3, 3] = torch.tensor([1.0, 0.0, 1.5])
+        k = torch.tensor([[8.0, 0, 8], [0, 8, 4], [0, 0, 1]], dtype=torch.float64)
+        els = [MapElement(1, hline(2.0 + index, -40, 40), False, 3),
+               MapElement(0, np.array([[5, -4], [9, -4], [9, 4], [5, 4], [5, -4]], float), True, 4),
+               MapElement(2, hline(-5.0, 40, 50), False, 5), MapElement(2, hline(-9.0), False, 6)]
+        return Frame(torch.zeros(1, 3, 8, 16), k[None], cam2ego[None], torch.eye(4, dtype=torch.float64),
+                     scene, index, index * 0.5, els)
+
+
+class PerfectModel(nn.Module):
+    """Returns the (ROI-clipped) ground truth of each frame in order as its predictions, with the
+    instance ids as track ids; records the state it is given."""
+
+    def __init__(self, source, roi):
+        super().__init__()
+        from data import clip_elements
+        self.w = nn.Parameter(torch.zeros(1))
+        self.answers = [clip_elements(source.frame(s, i).elements, roi)
+                        for s, n in source.scenes() for i in range(n)]
+        self.roi, self.calls = roi, []
+
+    def forward(self, images, ego2img, ego2global, scenes, state):
+        self.calls.append((scenes[0], state))
+        els = self.answers[len(self.calls) - 1]
+        rx, ry = self.roi
+        pts = torch.tensor(np.stack([resample_polylines(e.points[None], 20)[0] for e in els]))
+        uv = torch.stack([(pts[..., 0] + rx / 2) / rx, (pts[..., 1] + ry / 2) / ry], -1)[None]
+        logits = torch.full((1, len(els), 3), -9.0)
+        logits[0, torch.arange(len(els)), torch.tensor([e.cls for e in els])] = 4.0
+        out = SimpleNamespace(layers=[{"logits": logits, "points": uv}],
+                              query_mask=torch.ones(1, len(els), dtype=torch.bool),
+                              track_ids=torch.tensor([[e.instance_id for e in els]]))
+        return out, f"state after call {len(self.calls)}"
+
+
+def test_evaluate_runs_scenes_in_order_carries_state_and_draws(tmp_path):
+    source, cfg = ToySource(), SimpleNamespace(roi=(60.0, 30.0), num_cams=1, image_size=(8, 16))
+    model = PerfectModel(source, cfg.roi)
+    m = ev.evaluate(model, source, cfg, figures_dir=tmp_path, num_figures=2, draw_thr=0.5, log=lambda s: None)
+    assert m["mAP"] == 1.0 and m["cmAP"] == 1.0 and m["num_frames"] == 6 and m["scenes"] == 2
+    assert m["num_gts"] == {"ped_crossing": 6, "divider": 6, "boundary": 6}   # clipped to the ROI
+    assert [s for s, _ in model.calls] == ["a"] * 3 + ["b"] * 3
+    assert [st for _, st in model.calls] == [None] + [f"state after call {k}" for k in range(1, 6)]
+    assert len(m["figures"]) == 2 and all((tmp_path / p).is_file() for p in m["figures"])
+    assert ev.evaluate(PerfectModel(source, cfg.roi), source, cfg, max_frames=4, log=lambda s: None)[
+        "num_frames"] == 4
+
+
+def test_evaluate_with_the_real_model_and_toy_world():
+    from data import clip_elements
+    from mapexpert import MapExpert, get_config
+    from toy_world import ToyWorld, toy_config
+
+    torch.manual_seed(0)
+    cfg = get_config("toy", image_size=(32, 56))
+    source = ToyWorld(toy_config("tiny", val_scenes=1, frames_per_scene=2, clip_len=2), split="val")
+    m = ev.evaluate(MapExpert(cfg), source, cfg, log=lambda s: None)
+    name, n = source.scenes()[0]
+    want = [e.cls for i in range(n) for e in clip_elements(source.frame(name, i).elements, cfg.roi)]
+    assert m["num_frames"] == 2
+    assert list(m["num_gts"].values()) == [want.count(c) for c in range(3)]
+    assert sum(m["num_preds"].values()) >= 2 * cfg.num_queries          # every real query is kept
+    assert 0.0 <= m["mAP"] <= 1.0 and set(m["consistency"]) == {str(t) for t in THR}
+
+
+# --------------------------------------------------------------------------- command line
+
+def test_cli_writes_metrics_and_names_bad_checkpoints(tmp_path):
+    import train
+
+    sets = ["model.image_size=(32, 56)", "toy.val_scenes=1", "toy.train_scenes=1", "toy.frames_per_scene=3"]
+    train.main(["--preset", "toy", "--steps", "1", "--out", str(tmp_path / "run"), "--no-eval",
+                "--threads", "1"] + [a for s in sets for a in ("--set", s)])
+    ckpt = tmp_path / "run" / "ckpt.pt"
+    out = tmp_path / "eval"
+    ev.main(["--ckpt", str(ckpt), "--out", str(out), "--frames", "2", "--figures", "0", "--device", "cpu"])
+    import json
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["num_frames"] == 2 and m["threshold_set"] == "60x30" and m["figures"] == []
+    missing, corrupt = tmp_path / "none.pt", tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"not a checkpoint")
+    for path, problem in ((missing, "no such file"), (corrupt, "corrupt")):
+        with pytest.raises(SystemExit, match=f"{path}.*{problem}"):
+            ev.main(["--ckpt", str(path), "--out", str(tmp_path / "bad")])
+    assert not (tmp_path / "bad").exists()
+    with pytest.raises(SystemExit, match="not a folder"):
+        ev.main(["--ckpt", str(ckpt), "--out", str(corrupt)])

@@ -4,8 +4,8 @@ MapExpert (§Experiments) trains and evaluates on nuScenes and Argoverse 2; this
 toy world (toy_world.py). This file fixes the one sample schema all of them return (design.md,
 "One frame") and the generic helpers they share: clipping to the ROI, arc-length resampling (the
 20-point form of an element; batched for the evaluation), the BEV segmentation raster, the clip
-dataset and the collate with padding masks, and a figure of a frame. `python data.py --preview
-OUT.png` draws a toy-world frame with it (`--bench`, `--stats`: toy_world.py's helpers).
+dataset and the collate with padding masks. `python data.py --preview OUT.png` draws a toy-world
+frame (figures.plot_frame_truth); `--bench`, `--stats` are toy_world.py's helpers.
 
 Conventions (design.md): ego frame x forward, y left, z up (ground at z = 0), metres; poses are
 4x4 `a2b` matrices; cameras are OpenCV-style (x right, y down, z forward). Image coordinates:
@@ -340,57 +340,8 @@ def collate_clips(clips: list[list[Frame]], roi: tuple[float, float], seg_shape:
 
 
 # ----------------------------------------------------------------------------------------------
-# Figure and command line (the toy world's preview, statistics, benchmark)
+# Command line (the toy world's preview, statistics, benchmark)
 # ----------------------------------------------------------------------------------------------
-
-def plot_frame(frame: Frame, roi: tuple[float, float], seg_shape: tuple[int, int], path: str,
-               names: tuple[str, ...] | None = None) -> None:
-    """Save a figure: the camera images with the ground truth projected, and the BEV ground truth."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    n = frame.images.shape[0]
-    cols = min(3, n)
-    rows = (n + cols - 1) // cols
-    fig = plt.figure(figsize=(4 * cols + 5, 2.6 * rows + 0.6))
-    grid = fig.add_gridspec(rows, cols + 2)
-    proj = ego2img(frame.intrinsics, frame.cam2ego).numpy()  # (N, 4, 4)
-    h, w = frame.images.shape[2:]
-    for c in range(n):
-        ax = fig.add_subplot(grid[c // cols, c % cols])
-        ax.imshow(frame.images[c].permute(1, 2, 0).numpy(), extent=(0, w, h, 0), interpolation="nearest")
-        for el in frame.elements:
-            dense = resample_polyline(el.points, 200)
-            p = np.c_[dense, np.zeros(len(dense)), np.ones(len(dense))] @ proj[c].T
-            with np.errstate(divide="ignore", invalid="ignore"):
-                uv = np.where(p[:, 2:3] > 0.5, p[:, :2] / p[:, 2:3], np.nan)
-            ax.plot(uv[:, 0], uv[:, 1], color=CLASS_COLORS[el.cls], lw=1)
-        ax.set_xlim(0, w)
-        ax.set_ylim(h, 0)
-        ax.set_title(names[c] if names else f"camera {c}", fontsize=8)
-        ax.axis("off")
-    ax = fig.add_subplot(grid[:, cols:])
-    seg = rasterize(frame.elements, roi, seg_shape)
-    rgb = np.ones((*seg_shape, 3))
-    for k, colour in enumerate(CLASS_COLORS):
-        rgb[seg[k] > 0] = 0.6 + 0.4 * np.array(matplotlib.colors.to_rgb(colour))
-    ax.imshow(rgb, extent=(-roi[0] / 2, roi[0] / 2, -roi[1] / 2, roi[1] / 2))
-    for el in frame.elements:
-        ax.plot(el.points[:, 0], el.points[:, 1], color=CLASS_COLORS[el.cls], lw=1.5)
-        fixed = resample_polyline(el.points)
-        ax.plot(fixed[:, 0], fixed[:, 1], ".", color=CLASS_COLORS[el.cls], ms=3)
-        ax.text(*fixed[NUM_POINTS // 2], str(el.instance_id), fontsize=6)
-    ax.plot([0], [0], "k^", ms=6)
-    ax.set_aspect("equal")
-    ax.set_title(f"{frame.scene} frame {frame.frame}: BEV ground truth (x forward, y left)", fontsize=8)
-    handles = [matplotlib.lines.Line2D([], [], color=c, label=k)
-               for k, c in zip(CLASSES, CLASS_COLORS, strict=True)]
-    ax.legend(handles=handles, fontsize=7, loc="lower right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
 
 def main(argv: list[str] | None = None) -> None:
     # imported here, not at the top: toy_world builds on this module
@@ -431,7 +382,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.preview:
         name = world.scenes()[0][0]
         f = world.frame(name, args.frame)
-        plot_frame(f, cfg.roi, cfg.seg_shape, args.preview, cfg.cameras)
+        from figures import plot_frame_truth
+        plot_frame_truth(f, cfg.roi, cfg.seg_shape, args.preview, cfg.cameras)
         counts = [sum(e.cls == k for e in f.elements) for k in range(3)]
         print(f"wrote {args.preview}: {name} frame {args.frame}, elements "
               + ", ".join(f"{c} {k}" for k, c in zip(CLASSES, counts, strict=True)))

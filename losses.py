@@ -3,7 +3,7 @@
 Paper: "MapExpert", Appendix "Loss" (Eq. 11); the matching and the loss hyper-parameters follow
 MapTracker, whose settings the paper says it adopts ("We follow the majority of the settings from
 MapTracker"); facts in shared/reference/anchors.md, sections 2.1 and 3. The weights and the
-hyper-parameters are fields of train.TrainConfig.
+hyper-parameters are fields of config.TrainConfig.
 
     L_total = beta_1 L_cls + beta_2 L_reg + beta_3 L_seg + beta_4 L_expert-balance     (Eq. 11)
 
@@ -42,7 +42,7 @@ from torch import Tensor, nn
 from experts import balance_loss
 
 if TYPE_CHECKING:  # annotations only: train.py builds on this module
-    from train import TrainConfig
+    from config import TrainConfig
 
 FRESH, BACKGROUND = -1, -2     # `follow` codes of a query: free to match / must be background
 

@@ -41,7 +41,7 @@ from lwmd import FUSION_KINDS, align_bev, make_fusion, relative_pose
 @dataclass
 class ModelConfig:
     """Every size and switch of the model (Table 5's ablations included; the balance loss
-    weight lives in train.TrainConfig). Defaults: the paper-scale nuScenes setting (MapTracker's)."""
+    weight lives in config.TrainConfig). Defaults: the paper-scale nuScenes setting (MapTracker's)."""
 
     # geometry (design.md)
     roi: tuple[float, float] = (60.0, 30.0)          # (rx, ry) metres: x in [-rx/2, rx/2], y likewise

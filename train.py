@@ -4,7 +4,8 @@ the command line.
 Paper: "MapExpert", Appendix "Hyper-parameters"; the rest follows MapTracker, whose settings the
 paper says it adopts ("We follow the majority of the settings from MapTracker"); facts in
 shared/reference/anchors.md, sections 2.1 and 3. The losses of Eq. 11, the track-aware matching
-and the loss of a clip are in losses.py; their weights and hyper-parameters are TrainConfig's.
+and the loss of a clip are in losses.py; their weights and hyper-parameters are
+config.TrainConfig's (config.py: presets and --set overrides of every section).
 
 Clips (MapTracker-style streaming training): every sample is a clip of T consecutive frames,
 run in order by losses.ClipLoss with the model's State carried from frame to frame and detached
@@ -17,9 +18,7 @@ Run `python train.py --help`; the main command is `python train.py --preset toy 
 from __future__ import annotations
 
 import argparse
-import ast
 import contextlib
-import dataclasses
 import json
 import math
 import os
@@ -27,7 +26,7 @@ import random
 import signal
 import sys
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -35,206 +34,11 @@ import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 
+from config import DATA_SOURCES, TRAIN_PRESETS, RunConfig, config_differences, config_from_dict, make_config
 from data import ClipDataset
 from losses import PARTS, ClipLoss
-from mapexpert import MapExpert, ModelConfig, get_config
-from toy_world import ToyConfig, ToyWorld
-
-# --------------------------------------------------------------------------- configuration
-
-
-@dataclass
-class TrainConfig:
-    """Optimisation, loss weights and bookkeeping. Sources: the paper's "Hyper-parameters" and
-    "Loss" appendix, MapTracker's losses (reference/anchors.md 2.1, 3); "project" = this project's
-    choice; * = the StreamMapNet/MapTracker optimiser configs as recalled, not in reference/."""
-
-    # optimiser and schedule (paper: AdamW, grad clip, cosine with a 500-step linear warm-up)
-    batch_size: int = 4            # clips per process and micro-batch (MapTracker stage 3: 4 per GPU)
-    accum_steps: int = 1           # micro-batches per optimiser step (the paper needs large batches)
-    lr: float = 5e-4               # AdamW peak learning rate (StreamMapNet/MapTracker configs*)
-    weight_decay: float = 0.01     # AdamW weight decay (StreamMapNet/MapTracker configs*)
-    grad_clip: float = 35.0        # max L2 norm of the gradient: the paper's "norm 2.0 (max norm 35)"
-    total_steps: int = 20000       # length of the cosine schedule (project; fitted to --minutes)
-    warmup_steps: int = 500        # linear warm-up steps (paper)
-    warmup_ratio: float = 1 / 3    # lr at step 0 as a fraction of lr (StreamMapNet/MapTracker configs*)
-    min_lr_ratio: float = 3e-3     # cosine floor as a fraction of lr (StreamMapNet/MapTracker configs*)
-    seed: int = 0                  # seeds parameters, data order and every random draw
-    # Eq. 11 weights and the loss hyper-parameters
-    cls_weight: float = 5.0        # beta_1, focal classification (MapTracker FocalLoss 5.0)
-    reg_weight: float = 50.0       # beta_2, smooth-L1 polyline regression (MapTracker LinesL1Loss 50.0)
-    seg_weight: float = 10.0       # beta_3, focal BEV segmentation (MapTracker MaskFocalLoss 10.0)
-    dice_weight: float = 1.0       # dice BEV segmentation beside the focal one (MapTracker MaskDiceLoss 1.0)
-    balance_weight: float = 1.0    # beta_4, expert balance loss (project; alpha below sets its scale)
-    balance_alpha: float = 0.01    # alpha of Eq. 8 (the paper gives none; Switch Transformer's 0.01)
-    slice_weight: float = 1.0      # factor on the slice branch's cls + reg loss (project)
-    focal_alpha: float = 0.25      # focal loss alpha (MapTracker)
-    focal_gamma: float = 2.0       # focal loss gamma (MapTracker)
-    reg_beta: float = 0.01         # smooth-L1 beta on normalised points (MapTracker LinesL1Loss)
-    cost_cls: float = 5.0          # matching cost weight of the focal term (MapTracker FocalLossCost)
-    cost_reg: float = 50.0         # matching cost weight of the smooth-L1 term (MapTracker LinesL1Cost)
-    # bookkeeping
-    log_every: int = 10            # steps between progress lines / JSONL records
-    ckpt_every: int = 500          # steps between checkpoints (one is always written at the end)
-    num_workers: int = 0           # DataLoader worker processes (0: load in the training process)
-
-    def __post_init__(self):
-        for name in ("batch_size", "accum_steps", "total_steps", "log_every", "ckpt_every"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("lr", "grad_clip"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)}")
-        if self.warmup_steps < 0 or self.num_workers < 0:
-            raise ValueError("TrainConfig.warmup_steps and num_workers must be >= 0")
-        if not (0 < self.warmup_ratio <= 1 and 0 <= self.min_lr_ratio <= 1):
-            raise ValueError("TrainConfig.warmup_ratio must be in (0, 1] and min_lr_ratio in [0, 1]")
-
-
-TRAIN_PRESETS = {
-    # CPU toy world: small batches, a short warm-up and a higher lr for a from-scratch tiny model
-    "toy": dict(batch_size=2, lr=1e-3, total_steps=3000, warmup_steps=100, log_every=10, ckpt_every=200,
-                num_workers=1),     # one worker renders the next clips while the other core trains
-    "nuscenes": dict(),    # the MapTracker/paper defaults above
-    "av2": dict(),
-}
-
-
-# --------------------------------------------------------------------------- run configuration
-
-
-@dataclass
-class DataConfig:
-    """Where the clips come from; the toy world's own settings are toy_world.ToyConfig."""
-
-    source: str = "toy"               # toy | nuscenes | av2
-    dataroot: str = ""                # real data: the dataset folder
-    version: str = "v1.0-trainval"    # nuScenes version folder (v1.0-mini for a small try)
-    split: str = "original"           # real data: "original" scene lists or StreamMapNet's "geo" split
-    clip_len: int = 3                 # frames per training clip, in order (MapTracker trains on 5)
-    clip_stride: int = 1              # frames between the starts of two training clips
-
-    def __post_init__(self):
-        if self.source not in DATA_SOURCES:
-            raise ValueError(f"DataConfig.source: unknown data source {self.source!r}; one of {DATA_SOURCES}")
-        if self.split not in ("original", "geo"):
-            raise ValueError(f"DataConfig.split must be 'original' or 'geo', got {self.split!r}")
-        if self.source != "toy" and not self.dataroot:
-            raise ValueError(f"DataConfig.dataroot: --data {self.source} needs --dataroot PATH")
-        if self.clip_len < 1 or self.clip_stride < 1:
-            raise ValueError("DataConfig.clip_len and clip_stride must be >= 1")
-
-
-DATA_SOURCES = ("toy", "nuscenes", "av2")
-DATA_PRESETS = {"toy": dict(clip_len=3), "nuscenes": dict(source="nuscenes", clip_len=5),
-                "av2": dict(source="av2", clip_len=5)}
-
-
-@dataclass
-class RunConfig:
-    """Everything a run is made of: the sections of `--set SECTION.FIELD=VALUE`."""
-
-    preset: str
-    model: ModelConfig
-    data: DataConfig
-    toy: ToyConfig     # the toy world's settings (used when data.source == "toy")
-    train: TrainConfig
-
-    def sections(self) -> dict:
-        return {"model": self.model, "data": self.data, "toy": self.toy, "train": self.train}
-
-    def to_dict(self) -> dict:
-        return {"preset": self.preset, **{k: asdict(v) for k, v in self.sections().items()}}
-
-
-def make_config(preset: str, sets: list[str] = (), **data_fields) -> RunConfig:
-    """The named preset of every section, then `data_fields` (the --data/--dataroot/... flags),
-    then the `--set SECTION.FIELD=VALUE` overrides (SECTION may be left out when FIELD is unique)."""
-    if preset not in TRAIN_PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; presets: {sorted(TRAIN_PRESETS)}")
-    classes = {"model": ModelConfig, "data": DataConfig, "toy": ToyConfig, "train": TrainConfig}
-    values = {"model": {}, "data": {**DATA_PRESETS[preset], **data_fields}, "toy": {},
-              "train": dict(TRAIN_PRESETS[preset])}
-    for item in sets:
-        key, eq, text = item.partition("=")
-        section, _, name = key.strip().rpartition(".")
-        owners = [s for s, c in classes.items() if name in {f.name for f in fields(c)}]
-        if not eq or not name:
-            raise ValueError(f"--set {item!r}: expected SECTION.FIELD=VALUE, e.g. train.lr=1e-3")
-        if section and section not in classes:
-            raise ValueError(f"--set {item!r}: unknown section {section!r}; sections: {sorted(classes)}")
-        if not section:
-            if len(owners) != 1:
-                raise ValueError(f"--set {item!r}: field {name!r} is in {owners or 'no section'}; "
-                                 f"write SECTION.{name}=... with SECTION one of {sorted(classes)}")
-            section = owners[0]
-        if section not in owners:
-            raise ValueError(f"--set {item!r}: {classes[section].__name__} has no field {name!r}; fields: "
-                             f"{sorted(f.name for f in fields(classes[section]))}")
-        field = next(f for f in fields(classes[section]) if f.name == name)
-        values[section][name] = _parse_value(item, text, field, classes[section])
-    model, data = get_config(preset, **values["model"]), DataConfig(**values["data"])
-    toy = values["toy"]
-    for name in ("roi", "image_size", "seg_shape"):               # the toy world renders what the model reads
-        if name in toy and tuple(toy[name]) != getattr(model, name):
-            raise ValueError(f"toy.{name}={toy[name]!r} differs from model.{name}={getattr(model, name)!r}; "
-                             f"set model.{name} (the toy world follows it)")
-        toy[name] = getattr(model, name)
-    if toy.setdefault("clip_len", data.clip_len) != data.clip_len:
-        raise ValueError(f"toy.clip_len={toy['clip_len']} differs from data.clip_len={data.clip_len}; "
-                         f"set data.clip_len")
-    toy = ToyConfig(**toy)
-    if data.source == "toy" and len(toy.cameras) != model.num_cams:
-        raise ValueError(f"model.num_cams={model.num_cams} but the toy world has {len(toy.cameras)} cameras "
-                         f"(toy.cameras={toy.cameras})")
-    return RunConfig(preset, model, data, toy, TrainConfig(**values["train"]))
-
-
-def _parse_value(item: str, text: str, f: dataclasses.Field, cls: type):
-    """A --set value as a Python literal, checked against the field's default's type."""
-    default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-    try:
-        value = ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-        value = text                                                   # a bare word is a string
-    if isinstance(default, bool):
-        value = {"true": True, "false": False}.get(str(value).lower(), value)
-        ok = isinstance(value, bool)
-    elif isinstance(default, int):
-        ok = isinstance(value, int) and not isinstance(value, bool)
-    elif isinstance(default, float):
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-        value = float(value) if ok else value
-    elif isinstance(default, tuple):
-        ok = isinstance(value, (tuple, list))
-        value = tuple(value) if ok else value
-    elif isinstance(default, str):
-        ok, value = True, value if isinstance(value, str) else text
-    else:
-        ok = True
-    if not ok:
-        raise ValueError(f"--set {item!r}: {cls.__name__}.{f.name} is {type(default).__name__} "
-                         f"(default {default!r}), got {text!r}")
-    return value
-
-
-def config_from_dict(d: dict) -> RunConfig:
-    """Rebuild a RunConfig from a checkpoint's dictionaries (ValueError when they do not fit)."""
-    try:
-        return RunConfig(d["preset"], ModelConfig(**d["model"]), DataConfig(**d["data"]),
-                         ToyConfig(**d["toy"]), TrainConfig(**d["train"]))
-    except (KeyError, TypeError, ValueError) as e:
-        raise ValueError(f"its configuration does not fit this code ({type(e).__name__}: {e})") from e
-
-
-def config_differences(a: RunConfig, b: RunConfig) -> list[str]:
-    """'section.field: a != b' for every field where the two runs differ."""
-    da, db = a.to_dict(), b.to_dict()
-    out = [f"preset: {da['preset']!r} != {db['preset']!r}"] if da["preset"] != db["preset"] else []
-    for s in ("model", "data", "toy", "train"):
-        out += [f"{s}.{k}: {da[s][k]!r} != {db[s].get(k)!r}" for k in da[s] if da[s][k] != db[s].get(k)]
-    return out
-
+from mapexpert import MapExpert
+from toy_world import ToyWorld
 
 # --------------------------------------------------------------------------- data
 

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 import losses
+from config import TrainConfig
 from losses import BACKGROUND, FRESH
-from train import TrainConfig
 
 torch.set_num_threads(1)
 

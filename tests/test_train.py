@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
+import config
 import losses
 import train
 
@@ -199,7 +200,7 @@ def test_ddp_two_cpu_processes_equal_one_process_with_the_same_global_batch(tmp_
 
 def test_state_carried_between_frames_holds_no_graph():
     from mapexpert import MapExpert
-    cfg = train.make_config("toy", TINY).model
+    cfg = config.make_config("toy", TINY).model
     model = MapExpert(cfg)
     images = torch.rand(1, cfg.num_cams, 3, *cfg.image_size)
     ego2img = torch.eye(4).expand(1, cfg.num_cams, 4, 4)

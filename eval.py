@@ -54,7 +54,8 @@ import numpy as np
 import torch
 
 from data import CLASSES, MapElement, clip_elements, ego2img, resample_polylines
-from figures import plot_frame_predictions
+from experts import SparseExperts, merge_routing_stats, routing_stats
+from figures import plot_frame_predictions, plot_routing
 
 INTERP_NUM = 200         # points per polyline in the Chamfer distance (StreamMapNet INTERP_NUM)
 THRESHOLDS = {           # Chamfer thresholds in metres, by name
@@ -456,7 +457,10 @@ def evaluate(model, source, model_cfg, thresholds=None, max_frames: int | None =
     (the ROI's standard set); max_frames: stop after that many frames (the last scene cut);
     figures_dir: save `num_figures` evenly spread frames there (cameras with the predictions of
     score >= draw_thr, BEV prediction beside BEV ground truth). Returns chamfer_ap's dict with
-    the consistency keys, plus "scenes", "seconds", "figures" (paths).
+    the consistency keys, plus "scenes", "seconds", "figures" (paths) and, when the decoder has
+    sparse experts, "routing": experts.routing_stats pooled over all frames (the paper's Fig. 4;
+    a query's class is its predicted class if its score >= draw_thr, else it counts in the
+    overall figures only), drawn to figures_dir/routing.png ("routing_figure").
     """
     roi = tuple(model_cfg.roi)
     thresholds = THRESHOLDS[default_thresholds(roi)] if thresholds is None else tuple(thresholds)
@@ -467,7 +471,7 @@ def evaluate(model, source, model_cfg, thresholds=None, max_frames: int | None =
                if figures_dir is not None and num_figures > 0 else [])
     device = next(model.parameters()).device
     model.eval()
-    preds, gts, scenes, shown, state = [], [], [], [], None
+    preds, gts, scenes, shown, routing, state = [], [], [], [], [], None
     start = last_log = time.perf_counter()
     with torch.no_grad():
         for k, (name, i) in enumerate(plan):
@@ -481,6 +485,9 @@ def evaluate(model, source, model_cfg, thresholds=None, max_frames: int | None =
                                ego2img(frame.intrinsics, frame.cam2ego)[None].float().to(device),
                                frame.ego2global[None].double().to(device), [frame.scene], state)
             preds.append(predictions_from_output(out, roi))
+            if out.router:
+                score, cls = out.layers[-1]["logits"].sigmoid().max(-1)           # (1, Q)
+                routing.append(routing_stats(out.router, torch.where(score >= draw_thr, cls, -1)))
             gts.append(clip_elements(frame.elements, roi))
             scenes.append(frame.scene)
             if k in show:
@@ -496,6 +503,12 @@ def evaluate(model, source, model_cfg, thresholds=None, max_frames: int | None =
     metrics["seconds"] = time.perf_counter() - start
     metrics["figures"] = [plot_frame_predictions(f, p, g, roi, figures_dir, draw_thr)
                           for f, p, g in shown]
+    if routing:
+        stats = merge_routing_stats(routing)
+        metrics["routing"] = {k: v.tolist() for k, v in stats.items() if k != "counts"}
+        if figures_dir is not None:
+            Path(figures_dir).mkdir(parents=True, exist_ok=True)
+            metrics["routing_figure"] = plot_routing(stats, CLASSES, Path(figures_dir) / "routing.png")
     return metrics
 
 
@@ -571,11 +584,13 @@ def bench(num_frames: int = 1000, seed: int = 0) -> float:
 
 def evaluate_checkpoint(ckpt_path, out, device="auto", data: str | None = None, dataroot: str | None = None,
                         thresholds: str | None = None, frames: int | None = None, figures: int = 4,
-                        draw_thr: float = 0.4) -> dict:
+                        draw_thr: float = 0.4, jitter: float | None = None) -> dict:
     """Evaluate a train.py checkpoint on the validation scenes of its data source (or of `data` /
     `dataroot`), print the AP table, write OUT/metrics.json and the figures; returns the metrics.
 
-    thresholds: a THRESHOLDS name (default: the model ROI's standard set). FileNotFoundError /
+    thresholds: a THRESHOLDS name (default: the model ROI's standard set). jitter: switch router
+    jitter on at evaluation with this standard deviation (Appendix B, Table 8's robustness
+    sweep; experts.SparseExperts.jitter_at_eval). FileNotFoundError /
     ValueError name the path or the setting that is wrong; nothing is written before the
     checkpoint and the data source are known to be good.
     """
@@ -588,9 +603,17 @@ def evaluate_checkpoint(ckpt_path, out, device="auto", data: str | None = None, 
         raise ValueError(f"thresholds: unknown set {thresholds!r}; sets: {sorted(THRESHOLDS)}")
     if frames is not None and frames < 1:
         raise ValueError(f"--frames must be >= 1, got {frames}")
+    if jitter is not None and jitter < 0:
+        raise ValueError(f"--jitter must be >= 0, got {jitter}")
     if str(device) == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
     model, ckpt = load_model(ckpt_path, device)
+    experts = [m for m in model.modules() if isinstance(m, SparseExperts)]
+    if jitter is not None:
+        if not experts:
+            raise ValueError(f"--jitter: the model of {ckpt_path} has no sparse experts (use_experts=False)")
+        for m in experts:
+            m.jitter_std, m.jitter_at_eval = jitter, True
     cfg = ckpt["config"]
     if data or dataroot:
         cfg = dataclasses.replace(cfg, data=dataclasses.replace(
@@ -601,13 +624,15 @@ def evaluate_checkpoint(ckpt_path, out, device="auto", data: str | None = None, 
           f"{THRESHOLDS[name]} m, on {device}", flush=True)
     metrics = evaluate(model, source, cfg.model, THRESHOLDS[name], frames, out, figures, draw_thr,
                        log=lambda line: print(line, flush=True))
-    metrics.update(checkpoint=str(ckpt_path), step=ckpt["step"], data=cfg.data.source, threshold_set=name)
+    metrics.update(checkpoint=str(ckpt_path), step=ckpt["step"], data=cfg.data.source, threshold_set=name,
+                   jitter_at_eval=jitter)
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     print(format_table(metrics))
     share = metrics["consistency"]
     print("consistent share of TPs: " + ", ".join(f"@{t}m {v:.3f}" for t, v in share.items()))
-    print(f"wrote {out / 'metrics.json'} and {len(metrics['figures'])} figures", flush=True)
+    extra = " and routing.png (Fig. 4)" if "routing_figure" in metrics else ""
+    print(f"wrote {out / 'metrics.json'}, {len(metrics['figures'])} frame figures{extra}", flush=True)
     return metrics
 
 
@@ -630,6 +655,9 @@ def main(argv: list[str] | None = None) -> None:
                         help="score threshold of the drawn predictions (default 0.4, MapTracker's thr_det)")
     parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
                         help="auto: CUDA when available")
+    parser.add_argument("--jitter", type=float,
+                        help="router jitter std switched on at evaluation (Table 8's robustness sweep; "
+                             "default: off, as at test time)")
     parser.add_argument("--bench", action="store_true",
                         help="time chamfer_ap on synthetic frames on one core and exit (last line: seconds)")
     parser.add_argument("--bench-frames", type=int, default=1000, help="frames for --bench (default 1000)")
@@ -641,7 +669,7 @@ def main(argv: list[str] | None = None) -> None:
         parser.error("--ckpt and --out are required (or --bench)")
     try:
         evaluate_checkpoint(args.ckpt, args.out, args.device, args.data, args.dataroot, args.thresholds,
-                            args.frames, args.figures, args.draw_thr)
+                            args.frames, args.figures, args.draw_thr, args.jitter)
     except (OSError, ValueError) as e:          # missing / corrupt checkpoint, bad data path, ...
         raise SystemExit(f"eval.py: {e}") from None
 

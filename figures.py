@@ -4,6 +4,7 @@ Two figures share one layout (the camera images on the left, BEV panels on the r
 data.CLASS_COLORS): `plot_frame_truth` (a frame's ground truth, `python data.py --preview`) and
 `plot_frame_predictions` (a model's predictions beside the ground truth; eval.py draws a few
 evenly spread frames of every evaluation). Map elements are drawn on the ground (z = 0).
+`plot_routing` draws the paper's Fig. 4 from experts.routing_stats.
 """
 from __future__ import annotations
 
@@ -100,3 +101,34 @@ def plot_frame_predictions(frame, preds: list[dict], gts: list, roi, out_dir, dr
         _bev_axes(ax, frame, title, roi)
     os.makedirs(out_dir, exist_ok=True)
     return _save(fig, os.path.join(str(out_dir), f"frame_{frame.scene}_{frame.frame:03d}.png"))
+
+
+def plot_routing(stats: dict, classes, path) -> str:
+    """The paper's Fig. 4: per decoder layer (rows), the share of queries whose first choice,
+    second choice, or either choice (columns) is each expert, overall (black) and per predicted
+    class (class colours). stats: experts.routing_stats / merge_routing_stats."""
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    L, N = stats["first"].shape
+    fig, axes = plt.subplots(L, 3, figsize=(11, 1.9 * L + 0.6), squeeze=False, sharey="col")
+    x = np.arange(N)
+    width = 0.8 / (1 + len(classes))
+    for layer in range(L):
+        for col, name in enumerate(("first", "second", "either")):
+            ax = axes[layer, col]
+            ax.bar(x - 0.4 + width / 2, stats[name][layer].numpy(), width, color="k", label="all")
+            if "class_" + name in stats:
+                for c, cls in enumerate(classes):
+                    ax.bar(x - 0.4 + width * (c + 1.5), stats["class_" + name][layer, c].numpy(), width,
+                           color=CLASS_COLORS[c], label=cls)
+            ax.set_xticks(x)
+            ax.tick_params(labelsize=6)
+            ax.set_title(f"layer {layer}: {name} choice", fontsize=8)
+    axes[0, 0].legend(fontsize=6)
+    fig.supxlabel("expert", fontsize=8)
+    fig.supylabel("share of queries", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    matplotlib.pyplot.close(fig)
+    return str(path)

@@ -257,7 +257,7 @@ class PerfectModel(nn.Module):
         logits[0, torch.arange(len(els)), torch.tensor([e.cls for e in els])] = 4.0
         out = SimpleNamespace(layers=[{"logits": logits, "points": uv}],
                               query_mask=torch.ones(1, len(els), dtype=torch.bool),
-                              track_ids=torch.tensor([[e.instance_id for e in els]]))
+                              track_ids=torch.tensor([[e.instance_id for e in els]]), router=[])
         return out, f"state after call {len(self.calls)}"
 
 
@@ -289,6 +289,10 @@ def test_evaluate_with_the_real_model_and_toy_world():
     assert list(m["num_gts"].values()) == [want.count(c) for c in range(3)]
     assert sum(m["num_preds"].values()) >= 2 * cfg.num_queries          # every real query is kept
     assert 0.0 <= m["mAP"] <= 1.0 and set(m["consistency"]) == {str(t) for t in THR}
+    # routing (Fig. 4): every layer routes the same real queries, each to exactly K experts
+    tokens, either = m["routing"]["tokens"], torch.tensor(m["routing"]["either"])
+    assert len(tokens) == cfg.decoder_layers and len(set(tokens)) == 1 and tokens[0] >= 2 * cfg.num_queries
+    assert torch.allclose(either.sum(1), torch.full_like(either[:, 0], float(cfg.top_k)))
 
 
 # --------------------------------------------------------------------------- command line
@@ -305,6 +309,12 @@ def test_cli_writes_metrics_and_names_bad_checkpoints(tmp_path):
     import json
     m = json.loads((out / "metrics.json").read_text())
     assert m["num_frames"] == 2 and m["threshold_set"] == "60x30" and m["figures"] == []
+    assert m["jitter_at_eval"] is None and (out / "routing.png").is_file()
+    # Table 8's sweep: strong jitter at evaluation moves some queries to other experts
+    ev.main(["--ckpt", str(ckpt), "--out", str(tmp_path / "jit"), "--frames", "2", "--figures", "0",
+             "--device", "cpu", "--jitter", "0.5"])
+    mj = json.loads((tmp_path / "jit" / "metrics.json").read_text())
+    assert mj["jitter_at_eval"] == 0.5 and mj["routing"]["either"] != m["routing"]["either"]
     missing, corrupt = tmp_path / "none.pt", tmp_path / "corrupt.pt"
     corrupt.write_bytes(b"not a checkpoint")
     for path, problem in ((missing, "no such file"), (corrupt, "corrupt")):

@@ -70,9 +70,12 @@ class TrainConfig:
 
 
 TRAIN_PRESETS = {
-    # CPU toy world: small batches, a short warm-up and a higher lr for a from-scratch tiny model
-    "toy": dict(batch_size=2, lr=1e-3, total_steps=3000, warmup_steps=100, log_every=10, ckpt_every=200,
-                num_workers=1),     # one worker renders the next clips while the other core trains
+    # CPU toy world: small batches, a short warm-up and a higher lr for a from-scratch tiny model;
+    # 5x MapTracker's segmentation weights, since the dense BEV target is what trains the from-scratch
+    # backbone and encoder fastest (6-minute runs: mAP 0.030 -> 0.056 and 0.042 -> 0.070 over two seeds)
+    "toy": dict(batch_size=2, lr=1e-3, total_steps=3000, warmup_steps=100, seg_weight=50.0, dice_weight=5.0,
+                log_every=10, ckpt_every=200,
+                num_workers=1),     # one worker renders the next clips while the training threads run
     "nuscenes": dict(),    # the MapTracker/paper defaults above
     "av2": dict(),
 }

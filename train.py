@@ -343,7 +343,8 @@ def train(cfg: RunConfig, out_dir, *, steps: int | None = None, minutes: float |
     from the speed of the first FIT_AFTER steps so that the schedule ends with the time budget.
     resume: a checkpoint to continue from exactly; its configuration is used, and `cfg` (when not
     None) must equal it. threads: torch CPU threads per process; None shares the cores out among
-    the processes and their DataLoader workers (oversubscribed cores slow torch down many times).
+    the processes (not their DataLoader workers: the toy world's worker renders a step's clips in
+    ~15% of the step, and 2 threads + that worker beat 1 thread by ~1.3x on 2 cores).
     Returns {"step", "loss", "checkpoint", "eval"}.
     """
     from torch.nn.parallel import DistributedDataParallel
@@ -361,7 +362,7 @@ def train(cfg: RunConfig, out_dir, *, steps: int | None = None, minutes: float |
     tc = cfg.train
     rank, world, dev = init_distributed(device)
     if threads is None and dev.type == "cpu":
-        threads = max(1, len(os.sched_getaffinity(0)) // (world * (1 + tc.num_workers)))
+        threads = max(1, len(os.sched_getaffinity(0)) // world)
     if threads:
         torch.set_num_threads(threads)
     loader = None
@@ -513,12 +514,13 @@ def main(argv=None) -> dict | None:
                    help="train at most this many minutes (a fresh run fits its schedule to them)")
     p.add_argument("--out", default=None,
                    help="run folder (default runs/<preset>; on --resume the checkpoint's folder)")
-    p.add_argument("--resume", default=None, metavar="CKPT", help="continue exactly from a checkpoint")
+    p.add_argument("--resume", default=None, metavar="CKPT",
+                   help="continue exactly from a checkpoint (bit for bit with the same --threads)")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"),
                    help="default: auto (CUDA when there is one)")
     p.add_argument("--threads", type=int, default=None,
-                   help="torch CPU threads per process (default: the cores shared out among the processes "
-                        "and their data workers)")
+                   help="torch CPU threads per process (default: the cores shared out among the processes; "
+                        "lower it when heavy data workers compete for the cores)")
     p.add_argument("--no-eval", action="store_true", help="skip the evaluation after training")
     p.add_argument("--show-config", action="store_true", help="print the resolved configuration and exit")
     args = p.parse_args(argv)

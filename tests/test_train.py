@@ -79,10 +79,10 @@ def test_resume_after_a_budget_stop_and_a_ctrl_c_equals_a_straight_run(tmp_path,
     cli(split, "--steps", "2", sets=["train.total_steps=6", "train.num_workers=1"])   # stopped by the budget
     assert train.load_checkpoint(split / "ckpt.pt")["step"] == 2
     interrupt_at(monkeypatch, 2, frames=3)                              # Ctrl-C in the 2nd resumed step
-    result = train.main(["--resume", str(split / "ckpt.pt"), "--no-eval"])
+    result = train.main(["--resume", str(split / "ckpt.pt"), "--no-eval", "--threads", "1"])
     assert result["step"] == 4 and "interrupted at step 4" in capsys.readouterr().out
     monkeypatch.undo()
-    assert train.main(["--resume", str(split / "ckpt.pt"), "--no-eval"])["step"] == 6
+    assert train.main(["--resume", str(split / "ckpt.pt"), "--no-eval", "--threads", "1"])["step"] == 6
     a, b = params(straight / "ckpt.pt"), params(split / "ckpt.pt")
     assert all(torch.equal(a[k], b[k]) for k in a)
     ka, kb = (train.load_checkpoint(p / "ckpt.pt") for p in (straight, split))

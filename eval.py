@@ -53,7 +53,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from data import CLASSES, MapElement, clip_elements, ego2img, resample_polylines
+from data import CLASSES, MapElement, clip_elements, ego2img, rasterize, resample_polylines
 from experts import SparseExperts, merge_routing_stats, routing_stats
 from figures import plot_frame_predictions, plot_routing
 
@@ -460,7 +460,8 @@ def evaluate(model, source, model_cfg, thresholds=None, max_frames: int | None =
     the consistency keys, plus "scenes", "seconds", "figures" (paths) and, when the decoder has
     sparse experts, "routing": experts.routing_stats pooled over all frames (the paper's Fig. 4;
     a query's class is its predicted class if its score >= draw_thr, else it counts in the
-    overall figures only), drawn to figures_dir/routing.png ("routing_figure").
+    overall figures only), drawn to figures_dir/routing.png ("routing_figure"). A model with
+    bev_source="oracle" (the diagnostic) is given each frame's ground-truth raster as well.
     """
     roi = tuple(model_cfg.roi)
     thresholds = THRESHOLDS[default_thresholds(roi)] if thresholds is None else tuple(thresholds)
@@ -481,14 +482,16 @@ def evaluate(model, source, model_cfg, thresholds=None, max_frames: int | None =
                 raise ValueError(f"evaluate: frame {i} of scene {name!r} has images "
                                  f"{tuple(frame.images.shape)}, the model reads "
                                  f"{model_cfg.num_cams} x 3 x {tuple(model_cfg.image_size)}")
+            gts.append(clip_elements(frame.elements, roi))
+            truth = (torch.from_numpy(rasterize(gts[-1], roi, model_cfg.seg_shape))[None].to(device)
+                     if model_cfg.bev_source == "oracle" else None)     # the diagnostic's input
             out, state = model(frame.images[None].to(device),
                                ego2img(frame.intrinsics, frame.cam2ego)[None].float().to(device),
-                               frame.ego2global[None].double().to(device), [frame.scene], state)
+                               frame.ego2global[None].double().to(device), [frame.scene], state, truth)
             preds.append(predictions_from_output(out, roi))
             if out.router:
                 score, cls = out.layers[-1]["logits"].sigmoid().max(-1)           # (1, Q)
                 routing.append(routing_stats(out.router, torch.where(score >= draw_thr, cls, -1)))
-            gts.append(clip_elements(frame.elements, roi))
             scenes.append(frame.scene)
             if k in show:
                 shown.append((frame, preds[-1], gts[-1]))

@@ -297,8 +297,9 @@ class ClipLoss(nn.Module):
         state, assigned = None, None                              # a clip starts without memory
         loss, parts = 0.0, 0.0
         for t in range(T):
+            truth = batch.gt_seg[:, t] if self.model.cfg.bev_source == "oracle" else None
             out, state = self.model(batch.images[:, t], batch.ego2img[:, t], batch.ego2global[:, t],
-                                    batch.scenes, state)
+                                    batch.scenes, state, truth)
             follow = follow_ids(out.prev_index, out.query_mask, assigned)
             loss_t, parts_t, assigned = frame_loss(out, frame_targets(batch, t, self.roi), follow,
                                                    num_pos[t], self.cfg)

@@ -58,6 +58,8 @@ class ModelConfig:
     backbone_stages: int = 4                         # ResNet stages built (4: strides 4..32)
     fpn_levels: int = 3                              # last stages into the FPN (MapTracker: strides 8-32)
     # BEV encoder (BEVFormer); the FPN also has bev_dim channels
+    bev_source: str = "cameras"                      # cameras | oracle: F_t from the ground-truth raster
+                                                     # (a diagnostic: the decoder on perfect perception)
     bev_dim: int = 256                               # BEV / FPN channels C (MapTracker 256)
     encoder_layers: int = 2                          # BEVFormer layers (MapTracker 2, StreamMapNet 1)
     encoder_heads: int = 8                           # deformable attention heads (BEVFormer 8)
@@ -113,6 +115,8 @@ class ModelConfig:
         if not 1 <= self.fpn_levels <= self.backbone_stages <= 4:
             raise ValueError(f"ModelConfig: need 1 <= fpn_levels <= backbone_stages <= 4, got "
                              f"fpn_levels={self.fpn_levels}, backbone_stages={self.backbone_stages}")
+        if self.bev_source not in BEV_SOURCES:
+            raise ValueError(f"ModelConfig.bev_source must be one of {BEV_SOURCES}, got {self.bev_source!r}")
         if self.fusion not in FUSION_KINDS:
             raise ValueError(f"ModelConfig.fusion must be one of {FUSION_KINDS}, got {self.fusion!r}")
         if self.fusion in ("stack", "concat") and self.stack_frames < 2:
@@ -127,6 +131,8 @@ class ModelConfig:
         if self.jitter_std < 0:
             raise ValueError(f"ModelConfig.jitter_std must be >= 0, got {self.jitter_std}")
 
+
+BEV_SOURCES = ("cameras", "oracle")
 
 PRESETS = {
     # paper scale, nuScenes: MapTracker's settings (ResNet-50, FPN 3 x 256, 2-layer BEVFormer,
@@ -247,6 +253,25 @@ class SliceHead(nn.Module):
         return {"logits": self.cls(g).masked_fill(~mask[..., None], PAD_LOGIT), "points": out}
 
 
+class TruthBEV(nn.Module):
+    """F_t made from the ground-truth BEV raster in place of the cameras (bev_source="oracle").
+
+    A diagnostic, not part of the paper: with perception perfect, fusion, decoder and losses train
+    as usual, and the mAP they reach bounds what a better image-to-BEV path could buy at the same
+    budget. conv3x3-ReLU at the raster's resolution, max-pooled to the BEV grid (so one-cell
+    lines survive), conv3x3."""
+
+    def __init__(self, num_classes: int, dim: int, bev_hw: tuple[int, int]):
+        super().__init__()
+        self.bev_hw = bev_hw
+        self.pre = nn.Sequential(nn.Conv2d(num_classes, dim, 3, padding=1), nn.ReLU(inplace=True))
+        self.post = nn.Conv2d(dim, dim, 3, padding=1)
+
+    def forward(self, raster: Tensor) -> Tensor:
+        """raster (B, 3, Hs, Ws) in {0, 1} (data.rasterize) -> (B, C, bev_h, bev_w)."""
+        return self.post(F.adaptive_max_pool2d(self.pre(raster), self.bev_hw))
+
+
 class SegHead(nn.Module):
     """BEV segmentation for the auxiliary loss (after MapTracker's MapSegHead): conv3x3-BN-ReLU at
     the BEV resolution, bilinear upsampling to seg_shape, conv1x1 to 3 sigmoid logits (focal prior
@@ -278,11 +303,14 @@ class MapExpert(nn.Module):
         # ImageNet statistics, the usual input normalisation of a ResNet
         self.register_buffer("pixel_mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1), False)
         self.register_buffer("pixel_std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1), False)
-        self.backbone = ImageBackbone(cfg.backbone_depth, cfg.backbone_width, cfg.backbone_stages,
-                                      cfg.fpn_levels, cfg.bev_dim)
-        self.encoder = BEVEncoder(cfg.roi, cfg.bev_h, cfg.bev_w, cfg.bev_dim, cfg.encoder_layers,
-                                  cfg.encoder_heads, cfg.fpn_levels, cfg.num_cams, cfg.pillar_z,
-                                  cfg.pillar_points, cfg.points_per_anchor, cfg.encoder_ffn_dim)
+        if cfg.bev_source == "cameras":
+            self.backbone = ImageBackbone(cfg.backbone_depth, cfg.backbone_width, cfg.backbone_stages,
+                                          cfg.fpn_levels, cfg.bev_dim)
+            self.encoder = BEVEncoder(cfg.roi, cfg.bev_h, cfg.bev_w, cfg.bev_dim, cfg.encoder_layers,
+                                      cfg.encoder_heads, cfg.fpn_levels, cfg.num_cams, cfg.pillar_z,
+                                      cfg.pillar_points, cfg.points_per_anchor, cfg.encoder_ffn_dim)
+        else:
+            self.truth_bev = TruthBEV(cfg.num_classes, cfg.bev_dim, (cfg.bev_h, cfg.bev_w))
         self.fusion = make_fusion(cfg.fusion, cfg.bev_dim, cfg.stack_frames, cfg.roi)
         self.decoder = SparseExpertDecoder(cfg)
         self.slice_head = (SliceHead(cfg.dec_dim, cfg.num_points, cfg.num_classes, (cfg.bev_h, cfg.bev_w))
@@ -290,8 +318,11 @@ class MapExpert(nn.Module):
         self.seg_head = SegHead(cfg.bev_dim, cfg.seg_dim, cfg.num_classes, cfg.seg_shape)
 
     def _check(self, images: Tensor, ego2img: Tensor, ego2global: Tensor, scenes: list[str],
-               state: State | None) -> None:
+               state: State | None, bev_truth: Tensor | None) -> None:
         B = images.shape[0]
+        if (bev_truth is None) == (self.cfg.bev_source == "oracle"):
+            raise ValueError("MapExpert: bev_truth (B, 3, Hs, Ws), the ground-truth raster, is given "
+                             "exactly when ModelConfig.bev_source is 'oracle'")
         if images.dim() != 5 or images.shape[1:3] != (self.cfg.num_cams, 3):
             raise ValueError(f"MapExpert: images must be (B, num_cams={self.cfg.num_cams}, 3, H, W), "
                              f"got {tuple(images.shape)}")
@@ -307,17 +338,17 @@ class MapExpert(nn.Module):
                              f"(pass state=None to start over)")
 
     def forward(self, images: Tensor, ego2img: Tensor, ego2global: Tensor, scenes: list[str],
-                state: State | None = None) -> tuple[FrameOutput, State]:
+                state: State | None = None, bev_truth: Tensor | None = None) -> tuple[FrameOutput, State]:
         """images (B, N, 3, H, W) in [0, 1]; ego2img (B, N, 4, 4); ego2global (B, 4, 4) float64;
-        scenes: B scene names; state: the previous frame's State or None (first frame)."""
-        self._check(images, ego2img, ego2global, scenes, state)
+        scenes: B scene names; state: the previous frame's State or None (first frame);
+        bev_truth (B, 3, Hs, Ws): the ground-truth raster, only with bev_source="oracle"."""
+        self._check(images, ego2img, ego2global, scenes, state, bev_truth)
         B, N, _, H, W = images.shape
         dev = images.device
         ego2global = ego2global.double()
         same = [False] * B if state is None else [s == p for s, p in zip(scenes, state.scenes, strict=True)]
         keep = torch.tensor(same, dtype=torch.bool, device=dev)          # (B,) same scene as the state
 
-        feats = self.backbone(((images.flatten(0, 1) - self.pixel_mean) / self.pixel_std))
         prev = prev_valid = prev2curr = tracks = memory = None
         next_id = torch.zeros(B, dtype=torch.long, device=dev)
         if state is not None:
@@ -330,7 +361,11 @@ class MapExpert(nn.Module):
                             t.src.masked_fill(~keep[:, None], -1))
             next_id = state.next_id.masked_fill(~keep, 0)
 
-        bev = self.encoder(feats, ego2img, (H, W), prev, prev_valid)    # F_t
+        if bev_truth is None:
+            feats = self.backbone(((images.flatten(0, 1) - self.pixel_mean) / self.pixel_std))
+            bev = self.encoder(feats, ego2img, (H, W), prev, prev_valid)    # F_t
+        else:
+            bev = self.truth_bev(bev_truth.to(images.dtype))               # F_t, the diagnostic
         bev, memory = self.fusion(bev, ego2global, memory)               # C_t
         q = self.decoder.queries(B, tracks, prev2curr)                   # TQ(t)
         layers, routers, hidden, value = self.decoder(q, bev)
@@ -376,8 +411,9 @@ class MapExpert(nn.Module):
 def component_params(model: MapExpert) -> list[tuple[str, int, int]]:
     """(name, total, active) parameters per component, the paper's sparse expression."""
     d = model.decoder
-    parts = [("backbone (ResNet + FPN)", model.backbone), ("BEV encoder", model.encoder),
-             ("temporal fusion", model.fusion)]
+    parts = ([("backbone (ResNet + FPN)", model.backbone), ("BEV encoder", model.encoder)]
+             if model.cfg.bev_source == "cameras" else [("BEV from the ground truth", model.truth_bev)])
+    parts += [("temporal fusion", model.fusion)]
     parts += [(f"decoder layer {i}", layer) for i, layer in enumerate(d.layers)]
     parts += [("decoder queries / pose / heads", [d.input_proj, d.query_embed, d.ref_embed, d.pose_update,
                                                    d.query_pos, d.cls_head, d.reg_head])]
@@ -401,8 +437,9 @@ def summary(cfg: ModelConfig) -> None:
     total, active = param_counts(model)
     print(f"{'all':34s} {total:12,d} {active:12,d}")
     rx, ry = cfg.roi
-    print(f"images: {cfg.num_cams} x 3 x {cfg.image_size[0]} x {cfg.image_size[1]}; FPN strides "
-          f"{model.backbone.strides}, {cfg.bev_dim} channels")
+    if cfg.bev_source == "cameras":
+        print(f"images: {cfg.num_cams} x 3 x {cfg.image_size[0]} x {cfg.image_size[1]}; FPN strides "
+              f"{model.backbone.strides}, {cfg.bev_dim} channels")
     print(f"BEV: {cfg.bev_h} x {cfg.bev_w} cells of {rx / cfg.bev_w:.2f} x {ry / cfg.bev_h:.2f} m over "
           f"{rx:g} x {ry:g} m, {cfg.bev_dim} channels; pillars of {cfg.pillar_points} point(s) in z "
           f"{cfg.pillar_z}")

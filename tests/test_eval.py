@@ -247,7 +247,8 @@ class PerfectModel(nn.Module):
                         for s, n in source.scenes() for i in range(n)]
         self.roi, self.calls = roi, []
 
-    def forward(self, images, ego2img, ego2global, scenes, state):
+    def forward(self, images, ego2img, ego2global, scenes, state, bev_truth):
+        assert bev_truth is None                        # a camera model gets no ground-truth raster
         self.calls.append((scenes[0], state))
         els = self.answers[len(self.calls) - 1]
         rx, ry = self.roi
@@ -262,7 +263,8 @@ class PerfectModel(nn.Module):
 
 
 def test_evaluate_runs_scenes_in_order_carries_state_and_draws(tmp_path):
-    source, cfg = ToySource(), SimpleNamespace(roi=(60.0, 30.0), num_cams=1, image_size=(8, 16))
+    source, cfg = ToySource(), SimpleNamespace(roi=(60.0, 30.0), num_cams=1, image_size=(8, 16),
+                                                bev_source="cameras")
     model = PerfectModel(source, cfg.roi)
     m = ev.evaluate(model, source, cfg, figures_dir=tmp_path, num_figures=2, draw_thr=0.5, log=lambda s: None)
     assert m["mAP"] == 1.0 and m["cmAP"] == 1.0 and m["num_frames"] == 6 and m["scenes"] == 2

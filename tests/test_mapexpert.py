@@ -129,6 +129,30 @@ def test_switches_experts_slice_and_every_fusion():
         assert torch.isfinite(out.layers[-1]["points"]).all()
 
 
+def test_oracle_bev_reads_the_ground_truth_raster_and_not_the_images(clip):
+    """bev_source="oracle", the diagnostic: the decoder's scores change with the raster and not
+    with the images; the raster is required in that mode and refused otherwise."""
+    model = small_model(bev_source="oracle")
+    assert not hasattr(model, "backbone") and not hasattr(model, "encoder")
+    args = (clip.ego2img[:, 0], clip.ego2global[:, 0], clip.scenes, None)
+
+    def logits(images, raster):
+        with torch.no_grad():
+            return model(images, *args, raster)[0].layers[-1]["logits"]
+
+    truth = clip.gt_seg[:, 0]
+    assert truth.sum() > 0
+    a = logits(clip.images[:, 0], truth)
+    assert torch.equal(a, logits(torch.rand_like(clip.images[:, 0]), truth))
+    assert not torch.allclose(a, logits(clip.images[:, 0], truth.flip(-1)))
+    with pytest.raises(ValueError, match="bev_truth"):
+        model(clip.images[:, 0], *args)
+    with pytest.raises(ValueError, match="bev_truth"):
+        small_model()(clip.images[:, 0], *args, truth)
+    with pytest.raises(ValueError, match="bev_source"):
+        get_config("toy", bev_source="lidar")
+
+
 # --------------------------------------------------------------------------- projection and sampling
 
 

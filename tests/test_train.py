@@ -235,6 +235,19 @@ def test_main_command_trains_for_its_minutes_then_evaluates_and_draws(tmp_path, 
     assert (tmp_path / "loss.png").stat().st_size > 0
 
 
+def test_oracle_bev_diagnostic_trains_and_evaluates_from_the_raster(tmp_path):
+    """--set model.bev_source=oracle: training feeds each frame's ground-truth raster to the model,
+    and so does the evaluation (the model raises without it); no image parameters are saved."""
+    result = cli(tmp_path, "--steps", "2", sets=["model.bev_source=oracle"])
+    assert result["step"] == 2
+    names = train.load_checkpoint(tmp_path / "ckpt.pt")["model"].keys()
+    assert any(n.startswith("truth_bev.") for n in names)
+    assert not any(n.startswith(("backbone.", "encoder.")) for n in names)
+    import eval as evaluation
+    metrics = evaluation.evaluate_checkpoint(tmp_path / "ckpt.pt", tmp_path / "eval", figures=0)
+    assert 0.0 <= metrics["mAP"] <= 1.0
+
+
 def test_show_config_lines_are_set_arguments_that_reproduce_it(capsys):
     train.main(["--show-config", "--set", "train.lr=2e-3", "--set", "model.fusion=stack"])
     shown = capsys.readouterr().out

@@ -344,7 +344,7 @@ def train(cfg: RunConfig, out_dir, *, steps: int | None = None, minutes: float |
     resume: a checkpoint to continue from exactly; its configuration is used, and `cfg` (when not
     None) must equal it. threads: torch CPU threads per process; None shares the cores out among
     the processes (not their DataLoader workers: the toy world's worker renders a step's clips in
-    ~15% of the step, and 2 threads + that worker beat 1 thread by ~1.3x on 2 cores).
+    ~15% of the step, so it gets no core of its own).
     Returns {"step", "loss", "checkpoint", "eval"}.
     """
     from torch.nn.parallel import DistributedDataParallel

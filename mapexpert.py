@@ -353,8 +353,6 @@ class MapExpert(nn.Module):
         next_id = torch.zeros(B, dtype=torch.long, device=dev)
         if state is not None:
             prev2curr = relative_pose(state.ego2global, ego2global)       # (B, 4, 4)
-            prev, prev_valid = align_bev(state.bev, state.ego2global, ego2global, self.cfg.roi)
-            prev_valid = prev_valid & keep.view(B, 1, 1, 1)
             memory = self.fusion.reset(state.fusion, keep)
             t = state.tracks
             tracks = Tracks(t.embed, t.points, t.ids.masked_fill(~keep[:, None], -1),
@@ -362,6 +360,9 @@ class MapExpert(nn.Module):
             next_id = state.next_id.masked_fill(~keep, 0)
 
         if bev_truth is None:
+            if state is not None:       # the encoder's BEV queries start from the aligned previous BEV
+                prev, prev_valid = align_bev(state.bev, state.ego2global, ego2global, self.cfg.roi)
+                prev_valid = prev_valid & keep.view(B, 1, 1, 1)
             feats = self.backbone(((images.flatten(0, 1) - self.pixel_mean) / self.pixel_std))
             bev = self.encoder(feats, ego2img, (H, W), prev, prev_valid)    # F_t
         else:

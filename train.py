@@ -308,7 +308,8 @@ class _Interrupt:
         signal.signal(signal.SIGINT, self.old)
 
 
-FIT_AFTER = 10      # with --minutes, steps timed before the schedule is fitted to the budget
+FIT_AT = (10, 50, 200)   # with --minutes, the schedule is fitted to the budget after this many steps,
+                         # then refitted from the longer average: the first steps run slower
 
 
 def train_step(engine: nn.Module, model: nn.Module, optimizer, micro: list, world: int, dev: torch.device,
@@ -340,7 +341,7 @@ def train(cfg: RunConfig, out_dir, *, steps: int | None = None, minutes: float |
 
     steps / minutes: budgets of this invocation (stop after that many more steps / minutes);
     the run also stops at cfg.train.total_steps, the schedule's end. fit_schedule: set total_steps
-    from the speed of the first FIT_AFTER steps so that the schedule ends with the time budget.
+    from the speed of the first steps (FIT_AT) so that the schedule ends with the time budget.
     resume: a checkpoint to continue from exactly; its configuration is used, and `cfg` (when not
     None) must equal it. threads: torch CPU threads per process; None shares the cores out among
     the processes (not their DataLoader workers: the toy world's worker renders a step's clips in
@@ -435,9 +436,9 @@ def train(cfg: RunConfig, out_dir, *, steps: int | None = None, minutes: float |
                 step += 1
                 if fit_schedule and step == sampler.start + 1:
                     fit_from = time.time()
-                if fit_schedule and deadline is not None and step == sampler.start + 1 + FIT_AFTER:
-                    rate = torch.tensor([FIT_AFTER / (time.time() - fit_from)], dtype=torch.float64,
-                                        device=dev)
+                if fit_schedule and deadline is not None and step - sampler.start - 1 in FIT_AT:
+                    rate = torch.tensor([(step - sampler.start - 1) / (time.time() - fit_from)],
+                                        dtype=torch.float64, device=dev)
                     if world > 1:
                         dist.broadcast(rate, 0)
                     tc.total_steps = max(step + 1, step + int(0.97 * float(rate) * (deadline - time.time())))

@@ -227,7 +227,7 @@ def test_main_command_trains_for_its_minutes_then_evaluates_and_draws(tmp_path, 
     result = train.main(argv + [a for s in TINY for a in ("--set", s)])
     printed = capsys.readouterr().out
     ck = train.load_checkpoint(tmp_path / "ckpt.pt")
-    assert "schedule fitted to --minutes 0.15" in printed and ck["step"] > train.FIT_AFTER
+    assert "schedule fitted to --minutes 0.15" in printed and ck["step"] > train.FIT_AT[0]
     assert ck["step"] == ck["config"].train.total_steps or "--minutes 0.15 used" in printed
     assert 0.0 <= result["eval"]["mAP"] <= 1.0
     assert json.loads((tmp_path / "eval" / "metrics.json").read_text())["step"] == ck["step"]

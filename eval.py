@@ -449,7 +449,7 @@ def default_thresholds(roi) -> str:
 
 def evaluate(model, source, model_cfg, thresholds=None, max_frames: int | None = None,
              figures_dir=None, num_figures: int = 4, draw_thr: float = 0.4,
-             log=print) -> dict:
+             log=print, reset_every: int | None = None) -> dict:
     """Run `model` over the scenes of `source` (a data.FrameSource) in order and score it.
 
     Batch 1; the State is carried from frame to frame and the model resets it at each scene
@@ -462,9 +462,13 @@ def evaluate(model, source, model_cfg, thresholds=None, max_frames: int | None =
     a query's class is its predicted class if its score >= draw_thr, else it counts in the
     overall figures only), drawn to figures_dir/routing.png ("routing_figure"). A model with
     bev_source="oracle" (the diagnostic) is given each frame's ground-truth raster as well.
+    reset_every: a diagnostic of the tracking horizon; every scene is cut into pieces of that many
+    frames, each run as a scene of its own (memory and tracks start over; cAP counts per piece).
     """
     roi = tuple(model_cfg.roi)
     thresholds = THRESHOLDS[default_thresholds(roi)] if thresholds is None else tuple(thresholds)
+    if reset_every is not None and reset_every < 1:
+        raise ValueError(f"evaluate: reset_every must be >= 1, got {reset_every}")
     plan = [(name, i) for name, n in source.scenes() for i in range(n)][:max_frames]
     if not plan:
         raise ValueError("evaluate: the source has no frames to evaluate")
@@ -485,14 +489,15 @@ def evaluate(model, source, model_cfg, thresholds=None, max_frames: int | None =
             gts.append(clip_elements(frame.elements, roi))
             truth = (torch.from_numpy(rasterize(gts[-1], roi, model_cfg.seg_shape))[None].to(device)
                      if model_cfg.bev_source == "oracle" else None)     # the diagnostic's input
+            scene = frame.scene if reset_every is None else f"{frame.scene}#{i // reset_every}"
             out, state = model(frame.images[None].to(device),
                                ego2img(frame.intrinsics, frame.cam2ego)[None].float().to(device),
-                               frame.ego2global[None].double().to(device), [frame.scene], state, truth)
+                               frame.ego2global[None].double().to(device), [scene], state, truth)
             preds.append(predictions_from_output(out, roi))
             if out.router:
                 score, cls = out.layers[-1]["logits"].sigmoid().max(-1)           # (1, Q)
                 routing.append(routing_stats(out.router, torch.where(score >= draw_thr, cls, -1)))
-            scenes.append(frame.scene)
+            scenes.append(scene)
             if k in show:
                 shown.append((frame, preds[-1], gts[-1]))
             now = time.perf_counter()
@@ -587,13 +592,14 @@ def bench(num_frames: int = 1000, seed: int = 0) -> float:
 
 def evaluate_checkpoint(ckpt_path, out, device="auto", data: str | None = None, dataroot: str | None = None,
                         thresholds: str | None = None, frames: int | None = None, figures: int = 4,
-                        draw_thr: float = 0.4, jitter: float | None = None) -> dict:
+                        draw_thr: float = 0.4, jitter: float | None = None,
+                        reset_every: int | None = None) -> dict:
     """Evaluate a train.py checkpoint on the validation scenes of its data source (or of `data` /
     `dataroot`), print the AP table, write OUT/metrics.json and the figures; returns the metrics.
 
     thresholds: a THRESHOLDS name (default: the model ROI's standard set). jitter: switch router
     jitter on at evaluation with this standard deviation (Appendix B, Table 8's robustness
-    sweep; experts.SparseExperts.jitter_at_eval). FileNotFoundError /
+    sweep; experts.SparseExperts.jitter_at_eval). reset_every: see evaluate. FileNotFoundError /
     ValueError name the path or the setting that is wrong; nothing is written before the
     checkpoint and the data source are known to be good.
     """
@@ -608,6 +614,8 @@ def evaluate_checkpoint(ckpt_path, out, device="auto", data: str | None = None, 
         raise ValueError(f"--frames must be >= 1, got {frames}")
     if jitter is not None and jitter < 0:
         raise ValueError(f"--jitter must be >= 0, got {jitter}")
+    if reset_every is not None and reset_every < 1:
+        raise ValueError(f"--reset-every must be >= 1, got {reset_every}")
     if str(device) == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
     model, ckpt = load_model(ckpt_path, device)
@@ -626,9 +634,9 @@ def evaluate_checkpoint(ckpt_path, out, device="auto", data: str | None = None, 
     print(f"eval: {ckpt_path} (step {ckpt['step']}) on {cfg.data.source} val, thresholds {name} "
           f"{THRESHOLDS[name]} m, on {device}", flush=True)
     metrics = evaluate(model, source, cfg.model, THRESHOLDS[name], frames, out, figures, draw_thr,
-                       log=lambda line: print(line, flush=True))
+                       log=lambda line: print(line, flush=True), reset_every=reset_every)
     metrics.update(checkpoint=str(ckpt_path), step=ckpt["step"], data=cfg.data.source, threshold_set=name,
-                   jitter_at_eval=jitter)
+                   jitter_at_eval=jitter, reset_every=reset_every)
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     print(format_table(metrics))
@@ -661,6 +669,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--jitter", type=float,
                         help="router jitter std switched on at evaluation (Table 8's robustness sweep; "
                              "default: off, as at test time)")
+    parser.add_argument("--reset-every", type=int, metavar="K",
+                        help="diagnostic: cut every scene into pieces of K frames, memory and tracks "
+                             "starting over in each (compare with K = the training clip length)")
     parser.add_argument("--bench", action="store_true",
                         help="time chamfer_ap on synthetic frames on one core and exit (last line: seconds)")
     parser.add_argument("--bench-frames", type=int, default=1000, help="frames for --bench (default 1000)")
@@ -672,7 +683,7 @@ def main(argv: list[str] | None = None) -> None:
         parser.error("--ckpt and --out are required (or --bench)")
     try:
         evaluate_checkpoint(args.ckpt, args.out, args.device, args.data, args.dataroot, args.thresholds,
-                            args.frames, args.figures, args.draw_thr, args.jitter)
+                            args.frames, args.figures, args.draw_thr, args.jitter, args.reset_every)
     except (OSError, ValueError) as e:          # missing / corrupt checkpoint, bad data path, ...
         raise SystemExit(f"eval.py: {e}") from None
 

@@ -274,6 +274,13 @@ def test_evaluate_runs_scenes_in_order_carries_state_and_draws(tmp_path):
     assert len(m["figures"]) == 2 and all((tmp_path / p).is_file() for p in m["figures"])
     assert ev.evaluate(PerfectModel(source, cfg.roi), source, cfg, max_frames=4, log=lambda s: None)[
         "num_frames"] == 4
+    # --reset-every 2: each scene runs as pieces of 2 frames, each piece from an empty state
+    model = PerfectModel(source, cfg.roi)
+    m = ev.evaluate(model, source, cfg, log=lambda s: None, reset_every=2)
+    assert [s for s, _ in model.calls] == ["a#0", "a#0", "a#1", "b#0", "b#0", "b#1"]
+    assert m["scenes"] == 4 and m["mAP"] == 1.0 and m["cmAP"] == 1.0
+    with pytest.raises(ValueError, match="reset_every"):
+        ev.evaluate(model, source, cfg, log=lambda s: None, reset_every=0)
 
 
 def test_evaluate_with_the_real_model_and_toy_world():

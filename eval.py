@@ -593,13 +593,15 @@ def bench(num_frames: int = 1000, seed: int = 0) -> float:
 def evaluate_checkpoint(ckpt_path, out, device="auto", data: str | None = None, dataroot: str | None = None,
                         thresholds: str | None = None, frames: int | None = None, figures: int = 4,
                         draw_thr: float = 0.4, jitter: float | None = None,
-                        reset_every: int | None = None) -> dict:
+                        reset_every: int | None = None, track_thr: float | None = None) -> dict:
     """Evaluate a train.py checkpoint on the validation scenes of its data source (or of `data` /
     `dataroot`), print the AP table, write OUT/metrics.json and the figures; returns the metrics.
 
     thresholds: a THRESHOLDS name (default: the model ROI's standard set). jitter: switch router
     jitter on at evaluation with this standard deviation (Appendix B, Table 8's robustness
-    sweep; experts.SparseExperts.jitter_at_eval). reset_every: see evaluate. FileNotFoundError /
+    sweep; experts.SparseExperts.jitter_at_eval). reset_every: see evaluate. track_thr: the score
+    from which outputs are propagated as tracks, in place of the checkpoint's
+    model.track_score_thr (1: practically none, since scores are sigmoids). FileNotFoundError /
     ValueError name the path or the setting that is wrong; nothing is written before the
     checkpoint and the data source are known to be good.
     """
@@ -616,6 +618,8 @@ def evaluate_checkpoint(ckpt_path, out, device="auto", data: str | None = None, 
         raise ValueError(f"--jitter must be >= 0, got {jitter}")
     if reset_every is not None and reset_every < 1:
         raise ValueError(f"--reset-every must be >= 1, got {reset_every}")
+    if track_thr is not None and not 0 <= track_thr <= 1:
+        raise ValueError(f"--track-thr must be in [0, 1], got {track_thr}")
     if str(device) == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
     model, ckpt = load_model(ckpt_path, device)
@@ -626,6 +630,9 @@ def evaluate_checkpoint(ckpt_path, out, device="auto", data: str | None = None, 
         for m in experts:
             m.jitter_std, m.jitter_at_eval = jitter, True
     cfg = ckpt["config"]
+    if track_thr is not None:
+        model.cfg = dataclasses.replace(model.cfg, track_score_thr=track_thr)
+        cfg = dataclasses.replace(cfg, model=model.cfg)
     if data or dataroot:
         cfg = dataclasses.replace(cfg, data=dataclasses.replace(
             cfg.data, source=data or cfg.data.source, dataroot=dataroot or cfg.data.dataroot))
@@ -636,7 +643,7 @@ def evaluate_checkpoint(ckpt_path, out, device="auto", data: str | None = None, 
     metrics = evaluate(model, source, cfg.model, THRESHOLDS[name], frames, out, figures, draw_thr,
                        log=lambda line: print(line, flush=True), reset_every=reset_every)
     metrics.update(checkpoint=str(ckpt_path), step=ckpt["step"], data=cfg.data.source, threshold_set=name,
-                   jitter_at_eval=jitter, reset_every=reset_every)
+                   jitter_at_eval=jitter, reset_every=reset_every, track_score_thr=cfg.model.track_score_thr)
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     print(format_table(metrics))
@@ -672,6 +679,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--reset-every", type=int, metavar="K",
                         help="diagnostic: cut every scene into pieces of K frames, memory and tracks "
                              "starting over in each (compare with K = the training clip length)")
+    parser.add_argument("--track-thr", type=float, metavar="T",
+                        help="propagate outputs with score >= T as tracks (default: the checkpoint's "
+                             "model.track_score_thr; 1 propagates practically none)")
     parser.add_argument("--bench", action="store_true",
                         help="time chamfer_ap on synthetic frames on one core and exit (last line: seconds)")
     parser.add_argument("--bench-frames", type=int, default=1000, help="frames for --bench (default 1000)")
@@ -683,7 +693,8 @@ def main(argv: list[str] | None = None) -> None:
         parser.error("--ckpt and --out are required (or --bench)")
     try:
         evaluate_checkpoint(args.ckpt, args.out, args.device, args.data, args.dataroot, args.thresholds,
-                            args.frames, args.figures, args.draw_thr, args.jitter, args.reset_every)
+                            args.frames, args.figures, args.draw_thr, args.jitter, args.reset_every,
+                            args.track_thr)
     except (OSError, ValueError) as e:          # missing / corrupt checkpoint, bad data path, ...
         raise SystemExit(f"eval.py: {e}") from None
 

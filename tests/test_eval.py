@@ -324,6 +324,18 @@ def test_cli_writes_metrics_and_names_bad_checkpoints(tmp_path):
              "--device", "cpu", "--jitter", "0.5"])
     mj = json.loads((tmp_path / "jit" / "metrics.json").read_text())
     assert mj["jitter_at_eval"] == 0.5 and mj["routing"]["either"] != m["routing"]["either"]
+    # --track-thr: after one step every score is ~0.01, so threshold 0 makes all max_tracks slots
+    # real track queries at frame 2 (more routed tokens) and threshold 1 none
+    cfg = train.load_checkpoint(ckpt)["config"].model
+    for thr, tracks in ((0.0, cfg.max_tracks), (1.0, 0)):
+        ev.main(["--ckpt", str(ckpt), "--out", str(tmp_path / f"t{thr}"), "--frames", "2", "--figures", "0",
+                 "--device", "cpu", "--track-thr", str(thr)])
+        mt = json.loads((tmp_path / f"t{thr}" / "metrics.json").read_text())
+        assert mt["track_score_thr"] == thr
+        assert mt["routing"]["tokens"] == [2 * cfg.num_queries + tracks] * cfg.decoder_layers
+    assert m["track_score_thr"] == cfg.track_score_thr
+    with pytest.raises(SystemExit, match="track-thr"):
+        ev.main(["--ckpt", str(ckpt), "--out", str(tmp_path / "bad"), "--track-thr", "1.5"])
     missing, corrupt = tmp_path / "none.pt", tmp_path / "corrupt.pt"
     corrupt.write_bytes(b"not a checkpoint")
     for path, problem in ((missing, "no such file"), (corrupt, "corrupt")):

@@ -325,7 +325,8 @@ def test_cli_writes_metrics_and_names_bad_checkpoints(tmp_path):
     mj = json.loads((tmp_path / "jit" / "metrics.json").read_text())
     assert mj["jitter_at_eval"] == 0.5 and mj["routing"]["either"] != m["routing"]["either"]
     # --track-thr: after one step every score is ~0.01, so threshold 0 makes all max_tracks slots
-    # real track queries at frame 2 (more routed tokens) and threshold 1 none
+    # real track queries at frame 2 (more routed tokens); threshold 1 gives none (as the default
+    # 0.4 does at these scores), and metrics.json records which threshold ran
     cfg = train.load_checkpoint(ckpt)["config"].model
     for thr, tracks in ((0.0, cfg.max_tracks), (1.0, 0)):
         ev.main(["--ckpt", str(ckpt), "--out", str(tmp_path / f"t{thr}"), "--frames", "2", "--figures", "0",

@@ -309,7 +309,8 @@ class _Interrupt:
 
 
 FIT_AT = (10, 50, 200)   # with --minutes, the schedule is fitted to the budget after this many steps,
-                         # then refitted from the longer average: the first steps run slower
+FIT_EVERY = 200          # then every this many; each fit from the speed since the previous one (the
+                         # first steps run slower, and other work on the machine changes the speed)
 
 
 def train_step(engine: nn.Module, model: nn.Module, optimizer, micro: list, world: int, dev: torch.device,
@@ -341,7 +342,7 @@ def train(cfg: RunConfig, out_dir, *, steps: int | None = None, minutes: float |
 
     steps / minutes: budgets of this invocation (stop after that many more steps / minutes);
     the run also stops at cfg.train.total_steps, the schedule's end. fit_schedule: set total_steps
-    from the speed of the first steps (FIT_AT) so that the schedule ends with the time budget.
+    from the speed of the steps (FIT_AT, FIT_EVERY) so that the schedule ends with the time budget.
     resume: a checkpoint to continue from exactly; its configuration is used, and `cfg` (when not
     None) must equal it. threads: torch CPU threads per process; None shares the cores out among
     the processes (not their DataLoader workers: the toy world's worker renders a step's clips in
@@ -411,7 +412,7 @@ def train(cfg: RunConfig, out_dir, *, steps: int | None = None, minutes: float |
         t_start = time.time()
         deadline = t_start + 60 * minutes if minutes else None
         stop_at = min(tc.total_steps, step + steps) if steps else tc.total_steps
-        saved, fit_from = (ck["step"] if ck else None), None
+        saved, fitted = (ck["step"] if ck else None), None          # fitted: (step, time) of the last fit
         loss = math.nan
         with _Interrupt() as interrupt:
             while step < stop_at:
@@ -434,18 +435,23 @@ def train(cfg: RunConfig, out_dir, *, steps: int | None = None, minutes: float |
                 optimizer.step()
                 scheduler.step()
                 step += 1
-                if fit_schedule and step == sampler.start + 1:
-                    fit_from = time.time()
-                if fit_schedule and deadline is not None and step - sampler.start - 1 in FIT_AT:
-                    rate = torch.tensor([(step - sampler.start - 1) / (time.time() - fit_from)],
-                                        dtype=torch.float64, device=dev)
+                n = step - sampler.start - 1                         # steps since the first one
+                if fit_schedule and n == 0:
+                    fitted = (step, time.time())
+                if fit_schedule and deadline is not None and (n in FIT_AT or (n > FIT_AT[-1]
+                                                                              and n % FIT_EVERY == 0)):
+                    now = time.time()
+                    rate = (step - fitted[0]) / (now - fitted[1])
+                    fitted = (step, now)
+                    # rank 0's fit for every process, so that all stop at the same step
+                    total = torch.tensor([max(step + 1, step + int(0.97 * rate * (deadline - now)))],
+                                         device=dev)
                     if world > 1:
-                        dist.broadcast(rate, 0)
-                    tc.total_steps = max(step + 1, step + int(0.97 * float(rate) * (deadline - time.time())))
-                    scheduler.lr_lambdas[0].total = tc.total_steps
-                    stop_at = tc.total_steps
-                    if rank == 0:
-                        print(f"schedule fitted to --minutes {minutes:g}: {float(rate):.2f} steps/s -> "
+                        dist.broadcast(total, 0)
+                    old, tc.total_steps = tc.total_steps, int(total)
+                    scheduler.lr_lambdas[0].total = stop_at = tc.total_steps
+                    if rank == 0 and (n in FIT_AT or abs(tc.total_steps - old) > 0.01 * old):
+                        print(f"schedule fitted to --minutes {minutes:g}: {rate:.2f} steps/s -> "
                               f"train.total_steps={tc.total_steps}", flush=True)
                 progress.add(parts, grad_norm)
                 if step % tc.log_every == 0 or step == stop_at or step == sampler.start + 1:

@@ -7,6 +7,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -233,6 +234,27 @@ def test_main_command_trains_for_its_minutes_then_evaluates_and_draws(tmp_path, 
     assert json.loads((tmp_path / "eval" / "metrics.json").read_text())["step"] == ck["step"]
     assert all(Path(p).stat().st_size > 0 for p in result["eval"]["figures"]) and result["eval"]["figures"]
     assert (tmp_path / "loss.png").stat().st_size > 0
+
+
+def test_minutes_schedule_follows_a_slowdown_to_end_with_the_budget(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(train, "FIT_AT", (3, 6))
+    monkeypatch.setattr(train, "FIT_EVERY", 3)
+    calls, original = {"n": 0}, losses.frame_loss
+
+    def slowed(*a, **k):                         # from the 10th step on, every step takes 0.3 s more
+        calls["n"] += 1
+        if calls["n"] > 9 * 3:
+            time.sleep(0.1)
+        return original(*a, **k)
+    monkeypatch.setattr(losses, "frame_loss", slowed)
+    cli(tmp_path, "--minutes", "0.2")
+    printed = capsys.readouterr().out
+    ck = train.load_checkpoint(tmp_path / "ckpt.pt")
+    totals = [int(line.rsplit("=", 1)[1]) for line in printed.splitlines() if "schedule fitted" in line]
+    assert len(totals) >= 3 and totals[-1] < 0.8 * totals[1]   # refitted after the slowdown: shorter
+    # so the run ends with its schedule (the deadline may come during the very last step)
+    total = ck["config"].train.total_steps
+    assert total < 0.8 * totals[1] and ck["step"] >= total - 1
 
 
 def test_oracle_bev_diagnostic_trains_and_evaluates_from_the_raster(tmp_path):

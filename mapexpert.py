@@ -217,7 +217,9 @@ class SliceHead(nn.Module):
       which is detached, so the branch trains the BEV and the queries, not the decoder's
       polyline. The regression layers start at zero: the branch starts as the last layer.
 
-    Its output has the keys of a decoder layer and is supervised the same way (train.py).
+    Its output has the keys of a decoder layer and is supervised the same way (losses.py); the
+    predictions evaluated and propagated as tracks stay the last decoder layer's (on the toy
+    model the branch's own are worse: README, "Readings of the paper").
     """
 
     def __init__(self, dim: int, num_points: int, num_classes: int, bev_hw: tuple[int, int]):

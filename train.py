@@ -438,8 +438,8 @@ def train(cfg: RunConfig, out_dir, *, steps: int | None = None, minutes: float |
                 n = step - sampler.start - 1                         # steps since the first one
                 if fit_schedule and n == 0:
                     fitted = (step, time.time())
-                if fit_schedule and deadline is not None and (n in FIT_AT or (n > FIT_AT[-1]
-                                                                              and n % FIT_EVERY == 0)):
+                refit = n in FIT_AT or (n > FIT_AT[-1] and n % FIT_EVERY == 0)
+                if fit_schedule and deadline is not None and refit:
                     now = time.time()
                     rate = (step - fitted[0]) / (now - fitted[1])
                     fitted = (step, now)

@@ -251,10 +251,10 @@ def test_minutes_schedule_follows_a_slowdown_to_end_with_the_budget(tmp_path, mo
     printed = capsys.readouterr().out
     ck = train.load_checkpoint(tmp_path / "ckpt.pt")
     totals = [int(line.rsplit("=", 1)[1]) for line in printed.splitlines() if "schedule fitted" in line]
-    assert len(totals) >= 3 and totals[-1] < 0.8 * totals[1]   # refitted after the slowdown: shorter
-    # so the run ends with its schedule (the deadline may come during the very last step)
+    # refitted after the slowdown to a shorter schedule, which the run ends with (the deadline
+    # may come during its very last step)
     total = ck["config"].train.total_steps
-    assert total < 0.8 * totals[1] and ck["step"] >= total - 1
+    assert len(totals) >= 3 and total < 0.8 * totals[1] and ck["step"] >= total - 1
 
 
 def test_oracle_bev_diagnostic_trains_and_evaluates_from_the_raster(tmp_path):

@@ -28,6 +28,12 @@ ped_crossing = the smallest crossing id it merges, boundary = the ring's geometr
 (realdata.ring_key; realdata.py holds the helpers this module shares with nuscenes.py). Logs with
 known map changes are excluded by splits/av2_map_change_logs.txt.
 
+With `lidar=True` a frame also carries its sweep (`Frame.lidar`, (P, 4) float32): x, y, z and
+intensity / 255 of `sensors/lidar/<timestamp_ns>.feather`. av2 stores these points already in the
+ego-vehicle frame at the sweep's timestamp, up_lidar and down_lidar stacked and ego-motion
+compensated to `timestamp_ns` (av2/structures/sweep.py, Sweep and Sweep.from_feather), i.e. the
+frame's own ego frame: they are used as stored (`read_sweep`).
+
 The cameras' `cam2ego` is the fixed calibration; the camera images are up to 25 ms from the
 sweep (real logs: up to ~22 ms), and the ego motion over that time is not compensated (as
 StreamMapNet).
@@ -42,6 +48,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from data import Frame, MapElement
 from datasets.realdata import (
@@ -52,6 +59,7 @@ from datasets.realdata import (
     check_roi,
     crossing_outlines,
     field,
+    lidar_points,
     load_image,
     make_frame,
     pose_matrix,
@@ -79,6 +87,7 @@ RING_CAMERAS = ("ring_front_center", "ring_front_right", "ring_front_left", "rin
 SYNC_TOLERANCE_NS = 25_000_000
 JOIN_TOLERANCE = 0.01  # m: a divider piece continues another that ends this close to its start (map: 1 cm)
 POSE_COLUMNS = ("qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")
+LIDAR_COLUMNS = ("x", "y", "z", "intensity")  # of a sweep's x, y, z, intensity, laser_number, offset_ns
 INTRINSIC_COLUMNS = ("sensor_name", "fx_px", "fy_px", "cx_px", "cy_px", "height_px", "width_px")
 EXCLUDE_FILE = "av2_map_change_logs.txt"
 SUBSETS = ("train", "val", "test")  # the official split is the folder a log lies in
@@ -95,7 +104,18 @@ def read_feather(path: Path, columns: tuple[str, ...]) -> dict[str, np.ndarray]:
     missing = [c for c in columns if c not in table.column_names]
     if missing:
         raise ValueError(f"{path}: feather file lacks the columns {missing} (has {table.column_names})")
-    return {c: np.asarray(table.column(c).to_pylist()) for c in columns}
+    return {c: table.column(c).to_numpy() for c in columns}
+
+
+def read_sweep(path: Path) -> torch.Tensor:
+    """A LiDAR sweep feather as `Frame.lidar`: (P, 4) float32 x, y, z (ego frame, metres), intensity / 255.
+
+    The file's x, y, z (float16) are in the ego-vehicle frame at the sweep's timestamp: av2's
+    Sweep.from_feather: "The sweep is in the _ego_ reference frame" (both lidars, ego-motion
+    compensated to timestamp_ns), so no transform is applied; intensity is uint8 0..255.
+    """
+    cols = read_feather(path, LIDAR_COLUMNS)
+    return lidar_points(np.column_stack([cols[c] for c in "xyz"]), cols["intensity"])
 
 
 def pose_rows(cols: dict[str, np.ndarray]) -> list[np.ndarray]:
@@ -232,6 +252,7 @@ class Sweep:
     timestamp_ns: int
     ego2global: np.ndarray        # (4, 4) city_SE3_egovehicle at the sweep
     images: list[Path]            # one per ring camera, RING_CAMERAS order
+    lidar_path: Path              # sensors/lidar/<timestamp_ns>.feather, read only when lidar=True
 
 
 @dataclass
@@ -248,15 +269,20 @@ class Argoverse2Source:
 
     log_dirs: folders `<split>/<log_id>/` with city_SE3_egovehicle.feather, calibration/,
     map/log_map_archive_*.json, sensors/lidar/*.feather and sensors/cameras/<ring camera>/*.jpg.
-    Everything except the images is read and checked here, so bad input fails at construction.
+    lidar: also read each frame's sweep into `Frame.lidar` (otherwise it is None and no sweep file is
+    opened; their names still give the frames' timestamps).
+    Everything except the images and sweeps is read and checked here, so bad input fails at
+    construction; a missing or malformed image or sweep fails when its frame is loaded.
     """
 
-    def __init__(self, log_dirs: list[Path], roi=(60.0, 30.0), image_size=(480, 800), interval: int = 4):
+    def __init__(self, log_dirs: list[Path], roi=(60.0, 30.0), image_size=(480, 800), interval: int = 4,
+                 lidar: bool = False):
         if int(interval) != interval or interval < 1:
             raise ValueError(f"interval must be a positive int, got {interval!r}")
         self.roi = check_roi(roi)
         self.image_size = check_image_size(image_size)
         self.interval = int(interval)
+        self.lidar = bool(lidar)
         self._logs: dict[str, Log] = {}
         start = time.time()
         for i, d in enumerate(log_dirs):
@@ -289,7 +315,8 @@ class Argoverse2Source:
         pose_at = dict(zip(poses["timestamp_ns"].astype(np.int64).tolist(), pose_rows(poses), strict=True))
 
         # Nearest ring image per sweep; a sweep that lacks one within tolerance is not a frame.
-        lidar = timestamps_in(log_dir / "sensors" / "lidar", ".feather")
+        lidar_dir = log_dir / "sensors" / "lidar"
+        lidar = timestamps_in(lidar_dir, ".feather")
         cam_dirs = [log_dir / "sensors" / "cameras" / c for c in RING_CAMERAS]
         nearest, ok = [], np.ones(len(lidar), dtype=bool)
         for folder in cam_dirs:
@@ -311,7 +338,7 @@ class Argoverse2Source:
             if ts not in pose_at:
                 raise ValueError(f"{pose_path}: no pose at LiDAR timestamp {ts}")
             images = [d / f"{int(stamps[k])}.jpg" for d, stamps in zip(cam_dirs, nearest, strict=True)]
-            sweeps.append(Sweep(ts, pose_at[ts], images))
+            sweeps.append(Sweep(ts, pose_at[ts], images, lidar_dir / f"{ts}.feather"))
 
         maps = sorted((log_dir / "map").glob("log_map_archive_*.json"))
         if len(maps) != 1:
@@ -335,8 +362,9 @@ class Argoverse2Source:
             images.append(image)
             intrinsics.append(scale_intrinsics(K, sx, sy))
         elements = drop_repeated_dividers(log.world.to_ego(sweep.ego2global, self.roi))
+        lidar = read_sweep(sweep.lidar_path) if self.lidar else None
         return make_frame(images, intrinsics, log.cam2ego, sweep.ego2global, scene, index,
-                          sweep.timestamp_ns / 1e9, elements)
+                          sweep.timestamp_ns / 1e9, elements, lidar)
 
 
 def read_exclusions(split_dir: Path | str = SPLIT_DIR) -> list[str]:
@@ -354,13 +382,15 @@ def read_exclusions(split_dir: Path | str = SPLIT_DIR) -> list[str]:
 
 def make_source(dataroot, subset: str = "train", split: str = "original", roi=(60.0, 30.0),
                 image_size=(480, 800), interval: int = 4,
-                split_dir: Path | str = SPLIT_DIR) -> Argoverse2Source:
+                split_dir: Path | str = SPLIT_DIR, lidar: bool = False) -> Argoverse2Source:
     """The AV2 FrameSource of one subset of a split (what train.py / eval.py call).
 
     dataroot: the sensor dataset folder with train/, val/ (and test/) of log folders.
     subset:   "train" | "val" ("test" too for the original split)
     split:    "original" = the logs in `<dataroot>/<subset>/`; "geo" = StreamMapNet's
               geographically disjoint lists (splits/av2_geo_*.txt), drawn from train, val and test
+    lidar:    fill `Frame.lidar` with the frame's sweep, (P, 4) float32 x, y, z in the ego frame
+              (metres), intensity / 255 (read_sweep); False leaves it None
     Logs of the exclusion list are dropped, and listed logs that are not on disk are left out; both
     are counted in a printed line. No log left is an error.
     """
@@ -394,7 +424,7 @@ def make_source(dataroot, subset: str = "train", split: str = "original", roi=(6
               f"({EXCLUDE_FILE})")
     if not kept:
         raise ValueError(f"{dataroot}: no usable log for {source}")
-    return Argoverse2Source(kept, roi=roi, image_size=image_size, interval=interval)
+    return Argoverse2Source(kept, roi=roi, image_size=image_size, interval=interval, lidar=lidar)
 
 
 def main(argv=None):

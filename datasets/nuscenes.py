@@ -22,6 +22,11 @@ frame's ego frame and clipped by `data.clip_elements`, so instance ids are stabl
                 one exterior ring and one hole per city block, so a ring is a natural "boundary
                 instance", and its pieces inside the ROI share its id
 
+With `lidar=True` a frame also carries its LiDAR sweep (`Frame.lidar`, (P, 4) float32): the points
+of the LIDAR_TOP key frame's `.pcd.bin` in the frame's ego frame (x, y, z in metres) and their
+intensity / 255 in [0, 1] (`read_pcd_bin`). The frame's ego pose is that same sample_data's, so
+the calibration alone (lidar2ego) moves the points; no ego-motion correction is needed.
+
 The reference systems cut the map per frame (MapTR and MapTracker in the LiDAR frame, StreamMapNet
 in the ego frame; docs/references.md §8). This loader follows StreamMapNet's ego-centred cut
 (x forward, 60 x 30 m by default, 100 x 50 m supported) without the 0.2 m margin.
@@ -41,6 +46,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from data import Frame, MapElement
 from datasets.realdata import (
@@ -51,6 +57,7 @@ from datasets.realdata import (
     check_roi,
     crossing_outlines,
     field,
+    lidar_points,
     load_image,
     make_frame,
     pose_matrix,
@@ -76,6 +83,7 @@ CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BA
 EGO_CHANNEL = "LIDAR_TOP"  # the frame's ego pose is the LiDAR key frame's, as in StreamMapNet's converter
 LOCATIONS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
 TABLES = ("scene", "sample", "sample_data", "calibrated_sensor", "sensor", "ego_pose", "log")
+LIDAR_ROW_BYTES = 5 * 4  # a .pcd.bin row: float32 x, y, z, intensity, ring index
 MAP_LAYERS = ("node", "line", "polygon", "road_segment", "lane", "ped_crossing", "road_divider",
               "lane_divider")  # the layers read; a map expansion has more
 
@@ -140,6 +148,25 @@ def read_map_expansion(path: Path) -> WorldMap:
     return WorldMap(elements)
 
 
+def read_pcd_bin(path: Path, lidar2ego: np.ndarray) -> torch.Tensor:
+    """A LIDAR_TOP sweep file, moved into the ego frame: (P, 4) float32 x, y, z, intensity / 255.
+
+    A `.pcd.bin` holds little-endian float32 rows (x, y, z, intensity, ring index) in the LiDAR's own
+    frame (nuscenes-devkit's LidarPointCloud.from_file reads it as reshape(-1, 5) and keeps the
+    first four columns); the intensity is 0..255. lidar2ego (4, 4): the LIDAR_TOP calibrated_sensor.
+    A missing file, or one whose size is not a positive multiple of a row, raises naming it.
+    """
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: LiDAR sweep not found")
+    size = path.stat().st_size
+    if size == 0 or size % LIDAR_ROW_BYTES:
+        raise ValueError(f"{path}: {size} bytes, not a positive multiple of {LIDAR_ROW_BYTES} (float32 rows "
+                         "x, y, z, intensity, ring index); truncated or not a nuScenes LiDAR sweep")
+    rows = np.fromfile(path, dtype="<f4").reshape(-1, 5)
+    xyz = rows[:, :3].astype(np.float64) @ lidar2ego[:3, :3].T + lidar2ego[:3, 3]  # sensor -> ego
+    return lidar_points(xyz, rows[:, 3])
+
+
 class Tables:
     """The JSON tables of one version folder, by token; a failed lookup names the file and record."""
 
@@ -176,17 +203,22 @@ class KeyFrame:
     timestamp: float              # seconds
     ego2global: np.ndarray        # (4, 4)
     cameras: list[CameraShot]     # in CAMERAS order
+    lidar_path: Path              # the LIDAR_TOP key frame's .pcd.bin, read only when lidar=True
+    lidar2ego: np.ndarray         # (4, 4) LIDAR_TOP calibrated_sensor
 
 
 class NuScenesSource:
     """FrameSource over the given scenes of a nuScenes version folder (see make_source for splits).
 
     dataroot: folder with `<version>/*.json`, `samples/`, `maps/expansion/<location>.json`.
-    Everything except the images is read and checked here, so bad input fails at construction.
+    lidar: also read each frame's LIDAR_TOP sweep into `Frame.lidar` (otherwise it is None and no
+    sweep file is opened).
+    Everything except the images and sweeps is read and checked here, so bad input fails at
+    construction; a missing or malformed image or sweep fails when its frame is loaded.
     """
 
     def __init__(self, dataroot, version: str, scene_names: list[str], roi=(60.0, 30.0),
-                 image_size=(480, 800)):
+                 image_size=(480, 800), lidar: bool = False):
         self.dataroot = Path(dataroot)
         if not self.dataroot.is_dir():
             raise FileNotFoundError(f"{self.dataroot}: nuScenes dataroot not found")
@@ -195,6 +227,7 @@ class NuScenesSource:
         self.version = version
         self.roi = check_roi(roi)
         self.image_size = check_image_size(image_size)
+        self.lidar = bool(lidar)
         t = Tables(self.dataroot, version)
 
         # sample token -> channel -> key-frame sample_data (the devkit's sample['data'], not on disk)
@@ -232,13 +265,14 @@ class NuScenesSource:
         self._maps = {loc: self._read_map(loc) for loc in sorted(set(self._location.values()))}
 
     def _key_frame(self, t: Tables, sample: dict, data: dict[str, dict]) -> KeyFrame:
-        """The ego pose and the six calibrated cameras of one sample (`data`: channel -> sample_data)."""
+        """The ego pose, the six calibrated cameras and the LiDAR sweep's file and calibration of one
+        sample (`data`: channel -> sample_data)."""
         for channel in (EGO_CHANNEL, *CAMERAS):
             if channel not in data:
                 raise ValueError(f"{t.path['sample_data']}: sample {sample['token']!r} has no {channel} "
                                  "key frame")
-        ego2global = t.pose("ego_pose", t.value("sample_data", data[EGO_CHANNEL], "ego_pose_token"),
-                            f"{EGO_CHANNEL} of sample {sample['token']!r}")
+        lidar, lidar_owner = data[EGO_CHANNEL], f"{EGO_CHANNEL} of sample {sample['token']!r}"
+        ego2global = t.pose("ego_pose", t.value("sample_data", lidar, "ego_pose_token"), lidar_owner)
         global2ego = np.linalg.inv(ego2global)
         cameras = []
         for channel in CAMERAS:
@@ -257,8 +291,11 @@ class NuScenesSource:
                 path=self.dataroot / t.value("sample_data", sd, "filename"),
                 size_wh=(int(t.value("sample_data", sd, "width")), int(t.value("sample_data", sd, "height"))),
                 K=K, cam2ego=global2ego @ ego_cam @ t.pose("calibrated_sensor", calib_token, owner)))
+        lidar_calib = t.value("sample_data", lidar, "calibrated_sensor_token")
         return KeyFrame(timestamp=t.value("sample", sample, "timestamp") / 1e6,  # µs -> s
-                        ego2global=ego2global, cameras=cameras)
+                        ego2global=ego2global, cameras=cameras,
+                        lidar_path=self.dataroot / t.value("sample_data", lidar, "filename"),
+                        lidar2ego=t.pose("calibrated_sensor", lidar_calib, lidar_owner))
 
     def _read_map(self, location: str) -> WorldMap:
         path = self.dataroot / "maps" / "expansion" / f"{location}.json"
@@ -283,8 +320,9 @@ class NuScenesSource:
             images.append(image)
             intrinsics.append(scale_intrinsics(cam.K, sx, sy))
         elements = self._maps[self._location[scene]].to_ego(kf.ego2global, self.roi)
+        lidar = read_pcd_bin(kf.lidar_path, kf.lidar2ego) if self.lidar else None
         return make_frame(images, intrinsics, [c.cam2ego for c in kf.cameras], kf.ego2global,
-                          scene, index, kf.timestamp, elements)
+                          scene, index, kf.timestamp, elements, lidar)
 
 
 # Which split file holds a subset: (split, version) -> subset -> file under splits/.
@@ -297,12 +335,15 @@ GEO_SPLITS = {"train": "nuscenes_geo_train", "val": "nuscenes_geo_val"}
 
 
 def make_source(dataroot, subset: str = "train", split: str = "original", version: str = "v1.0-trainval",
-                roi=(60.0, 30.0), image_size=(480, 800), split_dir: Path | str = SPLIT_DIR) -> NuScenesSource:
+                roi=(60.0, 30.0), image_size=(480, 800), split_dir: Path | str = SPLIT_DIR,
+                lidar: bool = False) -> NuScenesSource:
     """The nuScenes FrameSource of one subset of a split (what train.py / eval.py call).
 
     subset:  "train" | "val" ("test" with v1.0-test)
     split:   "original" = the official scene lists (v1.0-mini: mini_train / mini_val);
              "geo" = StreamMapNet's geographically disjoint lists (splits/nuscenes_geo_*.txt)
+    lidar:   fill `Frame.lidar` with the LIDAR_TOP key-frame sweep in the ego frame, (P, 4) float32
+             x, y, z (metres), intensity / 255 (read_pcd_bin); False leaves it None
     Scenes of the list that the version folder lacks (e.g. the geo split over v1.0-mini) are left
     out and counted in a printed line; none present is an error.
     """
@@ -328,7 +369,7 @@ def make_source(dataroot, subset: str = "train", split: str = "original", versio
         raise ValueError(f"{folder}: none of the {len(listed)} scenes of {files[subset]}.txt are there")
     if len(names) < len(listed):
         print(f"nuscenes: {len(names)} of the {len(listed)} scenes of {files[subset]}.txt are in {folder}")
-    return NuScenesSource(dataroot, version, names, roi=roi, image_size=image_size)
+    return NuScenesSource(dataroot, version, names, roi=roi, image_size=image_size, lidar=lidar)
 
 
 def main(argv=None):

@@ -9,6 +9,7 @@
   (near-parallel overlapping ones merged) and road boundaries, cut into a frame's ego frame by
   `WorldMap.to_ego` (clipped to the ROI by `data.clip_elements`, so instance ids are stable across
   frames);
+- a LiDAR sweep as `data.Frame.lidar` (ego-frame points, intensity / 255);
 - the assembly of a `data.Frame`, and the summary the loaders' command lines print.
 
 No devkit is needed: json, numpy, shapely and PIL suffice.
@@ -284,14 +285,28 @@ class WorldMap:
         return clip_elements(elements, roi)
 
 
-def make_frame(images, intrinsics, cam2ego, ego2global, scene, index, timestamp, elements) -> Frame:
-    """Assemble the sample schema (docs/conventions.md, "One frame") from per-camera lists."""
+def lidar_points(xyz_ego: np.ndarray, intensity: np.ndarray) -> torch.Tensor:
+    """A frame's LiDAR sweep as `data.Frame.lidar`: (P, 4) float32 x, y, z, intensity.
+
+    xyz_ego (P, 3): metres in the frame's ego frame; intensity (P,): the raw 0..255 value of both
+    datasets (nuScenes' float, AV2's uint8), returned / 255 and clipped to [0, 1] (a few nuScenes
+    files hold values below 0, nuscenes-devkit issue #515).
+    """
+    xyz = np.asarray(xyz_ego, dtype=np.float64).reshape(-1, 3)
+    scaled = np.clip(np.asarray(intensity, dtype=np.float64).reshape(-1), 0.0, 255.0) / 255.0
+    return torch.from_numpy(np.column_stack([xyz, scaled]).astype(np.float32))
+
+
+def make_frame(images, intrinsics, cam2ego, ego2global, scene, index, timestamp, elements,
+               lidar: torch.Tensor | None = None) -> Frame:
+    """Assemble the sample schema (docs/conventions.md, "One frame") from per-camera lists
+    (lidar: the frame's sweep from `lidar_points`, or None when the source reads no sweeps)."""
     return Frame(
         images=torch.stack(images),                                            # (N_cam, 3, H, W)
         intrinsics=torch.from_numpy(np.stack(intrinsics)),                     # (N_cam, 3, 3) float64
         cam2ego=torch.from_numpy(np.stack(cam2ego)),                           # (N_cam, 4, 4) float64
         ego2global=torch.from_numpy(np.asarray(ego2global, dtype=np.float64)),  # (4, 4)
-        scene=scene, frame=index, timestamp=float(timestamp), elements=elements)
+        scene=scene, frame=index, timestamp=float(timestamp), elements=elements, lidar=lidar)
 
 
 def print_summary(source) -> None:

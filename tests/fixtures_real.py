@@ -150,6 +150,10 @@ NUSC_CAMERAS = {  # channel -> (viewing yaw, mounting translation)
 }
 # LIDAR_TOP as mounted on the nuScenes cars: x to the right, y forward (-90 degrees of yaw)
 NUSC_LIDAR = (np.deg2rad(-90.0), (0.943713, 0.0, 1.84023))
+# The two returns of every LIDAR_TOP sweep, in the LiDAR frame; the first one's intensity is
+# NUSC_KEY_INTENSITY + the frame's index in its scene in key frames, 200 in the other sweeps.
+NUSC_LIDAR_POINTS = ((1.0, 5.0, -1.8), (-2.0, 8.0, -1.7))
+NUSC_KEY_INTENSITY = 12.0
 NUSC_K = [[120.0, 0.0, 80.0], [0.0, 120.0, 45.0], [0.0, 0.0, 1.0]]
 NUSC_WH = (160, 90)
 MAP_KEYS = ("node", "line", "polygon", "drivable_area", "road_segment", "road_block", "lane", "ped_crossing",
@@ -251,8 +255,8 @@ def write_nuscenes(root: Path, version: str = "v1.0-mini", location: str = "sing
                           "width": 0 if lidar else NUSC_WH[0], "height": 0 if lidar else NUSC_WH[1],
                           "timestamp": stamp, "is_key_frame": key, "prev": "", "next": ""}
                     chains.setdefault((name, ch), []).append(sd)
-                    if lidar:
-                        write_pcd_bin(root / filename)
+                    if lidar:  # the first return's intensity tells which sweep a loader read
+                        write_pcd_bin(root / filename, NUSC_KEY_INTENSITY + k if key else 200.0)
                         continue
                     mark = None
                     if ch == "CAM_FRONT" and key:
@@ -281,10 +285,12 @@ def write_nuscenes(root: Path, version: str = "v1.0-mini", location: str = "sing
     return fx
 
 
-def write_pcd_bin(path: Path) -> None:
-    """A LiDAR sweep as nuScenes stores it (`.pcd.bin`): float32 rows x, y, z, intensity, ring index."""
+def write_pcd_bin(path: Path, intensity: float) -> None:
+    """A LiDAR sweep as nuScenes stores it (`.pcd.bin`): float32 rows x, y, z, intensity, ring index,
+    in the LiDAR frame. Two returns: NUSC_LIDAR_POINTS with intensities (`intensity`, 255)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    points = np.array([[1.0, 5.0, -1.8, 12.0, 3.0], [-2.0, 8.0, -1.7, 30.0, 5.0]], dtype=np.float32)
+    (x0, y0, z0), (x1, y1, z1) = NUSC_LIDAR_POINTS
+    points = np.array([[x0, y0, z0, intensity, 3.0], [x1, y1, z1, 255.0, 5.0]], dtype=np.float32)
     points.tofile(path)
 
 
@@ -346,6 +352,8 @@ AV2_SWEEPS = 10          # 10 Hz LiDAR sweeps: 1 s of driving
 AV2_CAM_OFFSET_NS = 3_000_000  # ring images 3 ms after each 20 Hz tick
 AV2_MAP_HEIGHT = 0.3           # the map's surface lies this far above the ego's origin
 AV2_RASTER_M = 0.3             # ground-height raster resolution (av2: 30 cm)
+# every sweep's two returns (ego frame; exact in float16)
+AV2_LIDAR_POINTS = ((1.0, 0.0, 0.0), (-3.5, 2.25, -1.5))
 
 def straight_lane(lane_id, x_range, y_range, intersection, left, right, successors):
     """A lane along x in the first frame's ego coordinates: (id, right boundary, left boundary,
@@ -454,10 +462,11 @@ def write_av2_log(root: Path, subset: str, log_id: str, drop_image: tuple[str, i
         "height_px": pa.array([AV2_SIZE_WH[c][1] for c in cams], pa.uint16()),
         "width_px": pa.array([AV2_SIZE_WH[c][0] for c in cams], pa.uint16())})
 
-    for ns in lidar_ns:  # the columns and types of av2's Sweep.from_feather; two returns per sweep
+    for k, ns in enumerate(lidar_ns):  # the columns and types of av2's Sweep.from_feather; two returns
+        (x0, y0, z0), (x1, y1, z1) = AV2_LIDAR_POINTS  # the first one's intensity: 7 + the sweep's index
         write_feather(log_dir / "sensors" / "lidar" / f"{ns}.feather", {
-            "x": pa.array([1.0, -3.5], pa.float16()), "y": pa.array([0.0, 2.25], pa.float16()),
-            "z": pa.array([0.0, -1.5], pa.float16()), "intensity": pa.array([7, 40], pa.uint8()),
+            "x": pa.array([x0, x1], pa.float16()), "y": pa.array([y0, y1], pa.float16()),
+            "z": pa.array([z0, z1], pa.float16()), "intensity": pa.array([7 + k, 255], pa.uint8()),
             "laser_number": pa.array([3, 31], pa.uint8()), "offset_ns": pa.array([1_200_000, 51_000_000],
                                                                                   pa.uint32())})
     for cam in cams:

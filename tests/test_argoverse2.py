@@ -17,6 +17,7 @@ from fixtures_real import (
     AV2_CAMERAS,
     AV2_CROSSING,
     AV2_FORK_LANES,
+    AV2_LIDAR_POINTS,
     AV2_SIZE_WH,
     matched_ids,
     to_global,
@@ -454,6 +455,35 @@ def test_bad_arguments(fx):
         source(fx, "test", split="geo")
     with pytest.raises(ValueError, match="split must be 'original' or 'geo'"):
         source(fx, split="newsplit")
+
+
+def test_lidar_sweep_is_read_as_stored_in_the_ego_frame_with_intensity_over_255(fx):
+    # av2 stores the sweeps in the ego frame (Sweep.from_feather), so the points come back as written;
+    # frame k is sweep 4k (interval 4), whose first return has intensity 7 + 4k
+    src = source(fx, lidar=True)
+    for k in range(3):
+        lidar = src.frame(LOG, k).lidar
+        assert lidar.dtype == torch.float32 and lidar.shape == (2, 4)
+        assert lidar[:, :3].tolist() == [list(p) for p in AV2_LIDAR_POINTS]
+        assert lidar[:, 3].tolist() == pytest.approx([(7 + 4 * k) / 255.0, 1.0], abs=1e-7)
+
+
+def test_without_lidar_no_sweep_is_read(fx):
+    src = source(fx)
+    (fx.log_dir / "sensors" / "lidar" / f"{fx.lidar_ns[4]}.feather").unlink()
+    frame = src.frame(LOG, 1)
+    assert frame.lidar is None and len(frame.elements) > 0
+
+
+def test_missing_or_incomplete_lidar_sweep(fx):
+    src = source(fx, lidar=True)
+    path = fx.log_dir / "sensors" / "lidar" / f"{fx.lidar_ns[4]}.feather"
+    write_feather(path, {k: v for k, v in rows(path).items() if k != "intensity"})
+    with pytest.raises(ValueError, match=re.escape(f"{path}: feather file lacks the columns ['intensity']")):
+        src.frame(LOG, 1)
+    path.unlink()
+    with pytest.raises(FileNotFoundError, match=re.escape(f"{path}: file not found")):
+        src.frame(LOG, 1)
 
 
 def test_cli_summarises_a_split(fx, capsys):

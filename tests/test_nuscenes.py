@@ -6,6 +6,7 @@ clipped with shapely (not data.clip_elements' own clipping).
 """
 import importlib
 import json
+import re
 import sys
 
 import numpy as np
@@ -17,6 +18,7 @@ from fixtures_real import (
     NUSC_CROSSING_UNION,
     NUSC_CROSSINGS,
     NUSC_DIVIDERS,
+    NUSC_KEY_INTENSITY,
     NUSC_ROAD_OUTLINE,
     NUSC_SCENES,
     NUSC_WH,
@@ -246,6 +248,62 @@ def test_fixture_has_what_the_devkit_reads(fx):
     assert np.isclose(np.rad2deg(np.arctan2(x_axis[1], x_axis[0])), -90.0) and lidar["camera_intrinsic"] == []
     expansion = json.loads((fx.dataroot / "maps" / "expansion" / f"{fx.location}.json").read_text())
     assert set(MAP_KEYS) | {"version", "canvas_edge", "arcline_path_3", "connectivity"} <= set(expansion)
+
+
+# --- LiDAR sweeps ---------------------------------------------------------------------------------
+
+# The fixture's two LiDAR returns (1, 5, -1.8) and (-2, 8, -1.7) under the LIDAR_TOP mount, -90
+# degrees of yaw at (0.943713, 0, 1.84023), worked out by hand: sensor (x, y, z) -> ego
+# (y + 0.943713, -x, z + 1.84023).
+NUSC_EGO_POINTS = [[5.0 + 0.943713, -1.0, -1.8 + 1.84023], [8.0 + 0.943713, 2.0, -1.7 + 1.84023]]
+
+
+def lidar_file(fx, scene, index):
+    """The key-frame LIDAR_TOP `.pcd.bin` of a frame, from the raw JSON."""
+    return fx.dataroot / raw_key_data(fx, fx.frames[scene][index]["sample"])["LIDAR_TOP"][0]["filename"]
+
+
+def test_lidar_sweep_is_the_key_frame_in_the_ego_frame_with_intensity_over_255(fx):
+    src = source(fx, lidar=True)
+    for scene, n in src.scenes():
+        for k in range(n):
+            lidar = src.frame(scene, k).lidar
+            assert lidar.dtype == torch.float32 and lidar.shape == (2, 4)
+            assert np.allclose(lidar[:, :3].numpy(), NUSC_EGO_POINTS, rtol=0.0, atol=1e-6)
+            # the key frame's sweep (first intensity 12 + k), not the non-key sweep 250 ms later (200)
+            assert lidar[:, 3].tolist() == pytest.approx([(NUSC_KEY_INTENSITY + k) / 255.0, 1.0], abs=1e-7)
+
+
+def test_lidar_intensity_below_0_is_clipped(fx):
+    # some real .pcd.bin files hold intensities below 0 (nuscenes-devkit issue #515); Frame.lidar
+    # promises [0, 1]
+    path = lidar_file(fx, "scene-0061", 0)
+    np.array([[1.0, 5.0, -1.8, -94.988, 3.0]], dtype=np.float32).tofile(path)
+    lidar = source(fx, lidar=True).frame("scene-0061", 0).lidar
+    assert lidar.shape == (1, 4) and lidar[0, 3].item() == 0.0
+    assert np.allclose(lidar[0, :3].numpy(), NUSC_EGO_POINTS[0], rtol=0.0, atol=1e-6)
+
+
+def test_without_lidar_no_sweep_is_read(fx):
+    lidar_file(fx, "scene-0061", 0).unlink()
+    frame = source(fx).frame("scene-0061", 0)
+    assert frame.lidar is None and len(frame.elements) > 0
+
+
+def test_missing_or_truncated_lidar_sweep(fx):
+    src = source(fx, lidar=True)
+    path = lidar_file(fx, "scene-0061", 1)
+    good = path.read_bytes()
+    assert len(good) == 2 * 5 * 4
+    path.write_bytes(good[:-4])
+    with pytest.raises(ValueError, match=re.escape(f"{path}: 36 bytes, not a positive multiple of 20")):
+        src.frame("scene-0061", 1)
+    path.write_bytes(b"")
+    with pytest.raises(ValueError, match=re.escape(f"{path}: 0 bytes")):
+        src.frame("scene-0061", 1)
+    path.unlink()
+    with pytest.raises(FileNotFoundError, match=re.escape(f"{path}: LiDAR sweep not found")):
+        src.frame("scene-0061", 1)
 
 
 # --- splits ---------------------------------------------------------------------------------------

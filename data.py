@@ -58,7 +58,8 @@ class Frame:
     frame: int  # index in the scene
     timestamp: float  # seconds
     elements: list[MapElement]  # inside the ROI, ego frame, clipped (pieces keep their id)
-    lidar: torch.Tensor | None = None  # (P, 3+) points in ego frame, when a loader has them
+    lidar: torch.Tensor | None = None  # (P, 4) float32 LiDAR sweep: x, y, z ego metres, intensity in
+    #                                   [0, 1]; None unless the source was asked for sweeps (lidar=True)
 
 
 def ego2img(intrinsics: torch.Tensor, cam2ego: torch.Tensor) -> torch.Tensor:
@@ -324,12 +325,38 @@ class Batch:
     gt_mask: torch.Tensor  # (B, T, E) bool, True for real elements
     gt_seg: torch.Tensor  # (B, T, 3, Hs, Ws) float32
     scenes: list[str]  # (B,)
+    lidar: torch.Tensor | None = None  # (B, T, P, 4) float32 sweeps padded to the batch's most points
+    lidar_mask: torch.Tensor | None = None  # (B, T, P) bool, True for real points
+
+    def sweeps(self, t: int) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Frame t's sweeps as MapExpert reads them, (points (B, P, 4), mask (B, P)); None without LiDAR."""
+        return None if self.lidar is None else (self.lidar[:, t], self.lidar_mask[:, t])
 
     def to(self, device: torch.device | str) -> Batch:
         """Move every tensor to `device`."""
         moved = {f.name: getattr(self, f.name).to(device) for f in dataclasses.fields(self)
                  if isinstance(getattr(self, f.name), torch.Tensor)}
         return dataclasses.replace(self, **moved)
+
+
+def stack_sweeps(frames: list[Frame]) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The frames' LiDAR sweeps padded to the most points: (points (F, P, 4), mask (F, P)), or None
+    when no frame has one. Either every frame has a sweep or none has (a clear error otherwise)."""
+    have = [f.lidar is not None for f in frames]
+    if not any(have):
+        return None
+    if not all(have):
+        f = frames[have.index(False)]
+        raise ValueError(f"frame {f.frame} of scene {f.scene!r} has no LiDAR sweep, other frames have one")
+    p = max(len(f.lidar) for f in frames)
+    points = torch.zeros(len(frames), p, 4, dtype=torch.float32)
+    mask = torch.zeros(len(frames), p, dtype=torch.bool)
+    for k, f in enumerate(frames):
+        if f.lidar.dim() != 2 or f.lidar.shape[1] != 4:
+            raise ValueError(f"frame {f.frame} of scene {f.scene!r}: lidar must be (P, 4), "
+                             f"got {tuple(f.lidar.shape)}")
+        points[k, :len(f.lidar)], mask[k, :len(f.lidar)] = f.lidar, True
+    return points, mask
 
 
 def collate_clips(clips: list[list[Frame]], roi: tuple[float, float], seg_shape: tuple[int, int]) -> Batch:
@@ -353,6 +380,9 @@ def collate_clips(clips: list[list[Frame]], roi: tuple[float, float], seg_shape:
                 points[i, j, k] = torch.from_numpy(resample_polyline(el.points))
             seg[i, j] = torch.from_numpy(rasterize(f.elements, roi, seg_shape))
     frames = [f for c in clips for f in c]
+    sweeps = stack_sweeps(frames)
+    lidar, lidar_mask = (None, None) if sweeps is None else (sweeps[0].unflatten(0, (b, t)),
+                                                              sweeps[1].unflatten(0, (b, t)))
     return Batch(
         images=torch.stack([f.images for f in frames]).reshape(b, t, *frames[0].images.shape),
         ego2img=ego2img(torch.stack([f.intrinsics for f in frames]),
@@ -360,4 +390,4 @@ def collate_clips(clips: list[list[Frame]], roi: tuple[float, float], seg_shape:
                             b, t, *frames[0].cam2ego.shape),
         ego2global=torch.stack([f.ego2global for f in frames]).double().reshape(b, t, 4, 4),
         gt_labels=labels, gt_points=points, gt_closed=closed, gt_ids=ids, gt_mask=ids >= 0,
-        gt_seg=seg, scenes=[c[0].scene for c in clips])
+        gt_seg=seg, scenes=[c[0].scene for c in clips], lidar=lidar, lidar_mask=lidar_mask)

@@ -57,7 +57,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from data import CLASSES, clip_elements, ego2img, rasterize, resample_polylines
+from data import CLASSES, clip_elements, ego2img, rasterize, resample_polylines, stack_sweeps
 from datasets import make_dataset
 from evaluation import chamfer_search, consistency
 from evaluation.diagnostics import (
@@ -324,9 +324,11 @@ def evaluate(model, source, model_cfg, thresholds=None, max_frames: int | None =
             truth = (torch.from_numpy(rasterize(gts[-1], roi, model_cfg.seg_shape))[None].to(device)
                      if model_cfg.bev_source == "oracle" else None)     # the diagnostic's input
             scenes.append(scene_piece(frame.scene, i, reset_every))
+            sweep = stack_sweeps([frame])                                   # (1, P, 4), (1, P) or None
             out, state = model(frame.images[None].to(device),
                                ego2img(frame.intrinsics, frame.cam2ego)[None].float().to(device),
-                               frame.ego2global[None].double().to(device), scenes[-1:], state, truth)
+                               frame.ego2global[None].double().to(device), scenes[-1:], state, truth,
+                               lidar=None if sweep is None else (sweep[0].to(device), sweep[1].to(device)))
             preds.append(out.predictions(roi))
             if keep is not None:
                 keep.append((frame.scene, frame.ego2global.numpy(), preds[-1], gts[-1]))

@@ -337,7 +337,7 @@ class ClipLoss(nn.Module):
             tg = frame_targets(batch, t, self.roi)
             dn = dn_targets(tg) if self.model.cfg.dn_groups else None      # denoising's inputs
             out, state = self.model(batch.images[:, t], batch.ego2img[:, t], batch.ego2global[:, t],
-                                    batch.scenes, state, truth, dn)
+                                    batch.scenes, state, truth, dn, batch.sweeps(t))
             follow = follow_ids(out.prev_index, out.query_mask, assigned)
             loss_t, parts_t, assigned = frame_loss(out, tg, follow, num_pos[t], self.cfg)
             loss, parts = loss + loss_t / T, parts + parts_t / T

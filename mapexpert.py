@@ -6,7 +6,8 @@ the majority of the settings from MapTracker"). One frame:
 
     images (B, N, 3, H, W) --ResNet + FPN (backbone.py)--> multi-scale image features
         --BEVFormer encoder (bev_encoder.py), BEV queries initialised from the aligned previous BEV-->
-    BEV F_t (B, C, bev_h, bev_w) --temporal fusion (lwmd.py: none | stack | concat | LWMD)--> C_t
+    BEV F_t (B, C, bev_h, bev_w) (or from a LiDAR sweep, or both fused: model.modality, lidar.py)
+        --temporal fusion (lwmd.py: none | stack | concat | LWMD)--> C_t
         --sparse expert tracking decoder (decoder.py), TQ(t) = [tracks of t-1, fresh queries]-->
     per layer: class logits (B, Q, 3) and polylines (B, Q, 20, 2); plus the slice branch and the
     BEV segmentation head (auxiliary loss), the router outputs, and the state for frame t+1.
@@ -34,6 +35,7 @@ from data import from_uv
 from decoder import Queries, SparseExpertDecoder, Tracks, cell_scores
 from denoising import Denoising, DNTargets, split_denoising
 from experts import JITTER_STD, RouterOutput
+from lidar import ConvFuser, PillarBEV
 from lwmd import FUSION_KINDS, align_bev, make_fusion, relative_pose
 from slice_head import SliceHead
 
@@ -59,9 +61,11 @@ class ModelConfig:
     backbone_width: int = 64                         # channels of the stem / first stage (ResNet: 64)
     backbone_stages: int = 4                         # ResNet stages built (4: strides 4..32)
     fpn_levels: int = 3                              # last stages into the FPN (MapTracker: strides 8-32)
-    # BEV encoder (BEVFormer); the FPN also has bev_dim channels
+    # which sensors make F_t (Table 7): camera (the paper's model) | lidar | fusion (pillars.py)
+    modality: str = "camera"
     bev_source: str = "cameras"                      # cameras | oracle: F_t from the ground-truth raster
                                                      # (a diagnostic: the decoder on perfect perception)
+    # BEV encoder (BEVFormer); the FPN also has bev_dim channels
     bev_dim: int = 256                               # BEV / FPN channels C (MapTracker 256)
     encoder_layers: int = 2                          # BEVFormer layers (MapTracker 2, StreamMapNet 1)
     encoder_heads: int = 8                           # deformable attention heads (BEVFormer 8)
@@ -69,6 +73,10 @@ class ModelConfig:
     pillar_points: int = 4                           # D anchors per pillar (BEVFormer 4)
     points_per_anchor: int = 2                       # sampling points per anchor and level (BEVFormer 8 / 4)
     encoder_ffn_dim: int = 512                       # encoder FFN hidden width (BEVFormer 2C)
+    # LiDAR branch (pillars.py; modality lidar or fusion)
+    lidar_dim: int = 64                              # pillar feature channels (PointPillars 64)
+    lidar_scale: int = 2                             # pillars per BEV cell along each axis (0.3 m at 0.6 m)
+    lidar_z: tuple[float, float] = (-3.0, 5.0)       # metres, points kept (StreamMapNet's pc_range z)
     # temporal fusion (lwmd.py, Table 5 "+ LWMD")
     fusion: str = "lwmd"                             # none | stack (Eq. 1) | concat (MapTracker) | lwmd
     stack_frames: int = 5                            # S for stack / concat, current frame included
@@ -96,12 +104,12 @@ class ModelConfig:
     seg_dim: int = 128                               # seg head hidden channels
 
     def __post_init__(self):
-        for name in ("roi", "image_size", "seg_shape", "pillar_z"):    # lists after a JSON round trip
+        for name in ("roi", "image_size", "seg_shape", "pillar_z", "lidar_z"):  # lists after JSON
             setattr(self, name, tuple(getattr(self, name)))
         positive = ("bev_h", "bev_w", "num_cams", "num_classes", "backbone_width", "bev_dim",
                     "encoder_heads", "pillar_points", "points_per_anchor", "encoder_ffn_dim", "dec_dim",
                     "decoder_layers", "dec_heads", "dec_points", "num_queries", "num_experts", "top_k",
-                    "expert_hidden", "seg_dim")
+                    "expert_hidden", "seg_dim", "lidar_dim", "lidar_scale")
         for name in positive:
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"ModelConfig.{name} must be an integer >= 1, got {getattr(self, name)!r}")
@@ -111,13 +119,15 @@ class ModelConfig:
                 raise ValueError(f"ModelConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.num_points < 2:
             raise ValueError(f"ModelConfig.num_points must be >= 2, got {self.num_points}")
-        for name in ("roi", "image_size", "seg_shape", "pillar_z"):
+        for name in ("roi", "image_size", "seg_shape", "pillar_z", "lidar_z"):
             if len(getattr(self, name)) != 2:
                 raise ValueError(f"ModelConfig.{name} must have 2 entries, got {getattr(self, name)!r}")
         if min(self.roi) <= 0 or min(self.image_size) < 1 or min(self.seg_shape) < 1:
             raise ValueError("ModelConfig.roi, image_size and seg_shape must be positive")
-        if not self.pillar_z[0] < self.pillar_z[1]:
-            raise ValueError(f"ModelConfig.pillar_z must be (low, high) with low < high, got {self.pillar_z}")
+        for name in ("pillar_z", "lidar_z"):
+            if not getattr(self, name)[0] < getattr(self, name)[1]:
+                raise ValueError(f"ModelConfig.{name} must be (low, high) with low < high, "
+                                 f"got {getattr(self, name)}")
         if self.backbone_depth not in RESNET_DEPTHS:
             raise ValueError(f"ModelConfig.backbone_depth must be one of {sorted(RESNET_DEPTHS)}, "
                              f"got {self.backbone_depth}")
@@ -126,6 +136,11 @@ class ModelConfig:
                              f"fpn_levels={self.fpn_levels}, backbone_stages={self.backbone_stages}")
         if self.bev_source not in BEV_SOURCES:
             raise ValueError(f"ModelConfig.bev_source must be one of {BEV_SOURCES}, got {self.bev_source!r}")
+        if self.modality not in MODALITIES:
+            raise ValueError(f"ModelConfig.modality must be one of {MODALITIES}, got {self.modality!r}")
+        if self.bev_source == "oracle" and self.modality != "camera":
+            raise ValueError("ModelConfig: bev_source='oracle' replaces the sensors; "
+                             "it needs modality='camera'")
         if self.fusion not in FUSION_KINDS:
             raise ValueError(f"ModelConfig.fusion must be one of {FUSION_KINDS}, got {self.fusion!r}")
         if self.fusion in ("stack", "concat") and self.stack_frames < 2:
@@ -142,6 +157,7 @@ class ModelConfig:
 
 
 BEV_SOURCES = ("cameras", "oracle")
+MODALITIES = ("camera", "lidar", "fusion")
 
 PRESETS = {
     # paper scale, nuScenes: MapTracker's settings (ResNet-50, FPN 3 x 256, 2-layer BEVFormer,
@@ -158,12 +174,13 @@ PRESETS = {
     # (strides 4, 8, 16) with a 2-level FPN, a 25 x 50 BEV (1.2 m cells) of 64 channels, one
     # encoder layer; the toy map is flat (ground at z = 0), so each pillar is one anchor on the
     # ground with 4 sampling points; a 3-layer decoder of width 128 with 30 fresh queries and 20
-    # track slots (the toy world has ~7 elements per frame, at most ~15)
+    # track slots (the toy world has ~7 elements per frame, at most ~15); LiDAR pillars of 0.6 m
+    # with 32 channels when modality is lidar or fusion
     "toy": dict(image_size=(64, 112), bev_h=25, bev_w=50, seg_shape=(50, 100),
                 backbone_depth=10, backbone_width=16, backbone_stages=3, fpn_levels=2,
                 bev_dim=64, encoder_layers=1, encoder_heads=4, pillar_z=(-0.5, 0.5), pillar_points=1,
                 points_per_anchor=4, encoder_ffn_dim=128, dec_dim=128, decoder_layers=3, dec_heads=4,
-                num_queries=30, max_tracks=20, expert_hidden=128, seg_dim=32),
+                num_queries=30, max_tracks=20, expert_hidden=128, seg_dim=32, lidar_dim=32),
 }
 
 
@@ -279,14 +296,18 @@ class MapExpert(nn.Module):
         # ImageNet statistics, the usual input normalisation of a ResNet
         self.register_buffer("pixel_mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1), False)
         self.register_buffer("pixel_std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1), False)
-        if cfg.bev_source == "cameras":
+        if cfg.bev_source == "oracle":
+            self.truth_bev = TruthBEV(cfg.num_classes, cfg.bev_dim, (cfg.bev_h, cfg.bev_w))
+        if cfg.bev_source == "cameras" and cfg.modality != "lidar":
             self.backbone = ImageBackbone(cfg.backbone_depth, cfg.backbone_width, cfg.backbone_stages,
                                           cfg.fpn_levels, cfg.bev_dim)
             self.encoder = BEVEncoder(cfg.roi, cfg.bev_h, cfg.bev_w, cfg.bev_dim, cfg.encoder_layers,
                                       cfg.encoder_heads, cfg.fpn_levels, cfg.num_cams, cfg.pillar_z,
                                       cfg.pillar_points, cfg.points_per_anchor, cfg.encoder_ffn_dim)
-        else:
-            self.truth_bev = TruthBEV(cfg.num_classes, cfg.bev_dim, (cfg.bev_h, cfg.bev_w))
+        if cfg.modality != "camera":
+            self.lidar = PillarBEV(cfg.roi, (cfg.bev_h, cfg.bev_w), cfg.bev_dim, cfg.lidar_dim,
+                                   cfg.lidar_scale, cfg.lidar_z)
+        self.fuser = ConvFuser(cfg.bev_dim) if cfg.modality == "fusion" else None
         self.fusion = make_fusion(cfg.fusion, cfg.bev_dim, cfg.stack_frames, cfg.roi)
         self.decoder = SparseExpertDecoder(cfg)
         self.slice_head = (SliceHead(cfg.dec_dim, cfg.num_points, cfg.num_classes, (cfg.bev_h, cfg.bev_w))
@@ -295,8 +316,15 @@ class MapExpert(nn.Module):
         self.denoising = Denoising(cfg) if cfg.dn_groups else None     # built last: the rest inits as without
 
     def _check(self, images: Tensor, ego2img: Tensor, ego2global: Tensor, scenes: list[str],
-               state: State | None, bev_truth: Tensor | None) -> None:
+               state: State | None, bev_truth: Tensor | None, lidar: tuple[Tensor, Tensor] | None) -> None:
         B = images.shape[0]
+        if (lidar is None) != (self.cfg.modality == "camera"):
+            raise ValueError(f"MapExpert: lidar (points (B, P, 4), mask (B, P)) is given exactly when "
+                             f"ModelConfig.modality is 'lidar' or 'fusion' (it is {self.cfg.modality!r})")
+        if lidar is not None and (lidar[0].dim() != 3 or lidar[0].shape[0] != B or lidar[0].shape[2] != 4
+                                  or lidar[1].shape != lidar[0].shape[:2]):
+            raise ValueError(f"MapExpert: lidar must be points ({B}, P, 4) and a mask ({B}, P), got "
+                             f"{tuple(lidar[0].shape)} and {tuple(lidar[1].shape)}")
         if (bev_truth is None) == (self.cfg.bev_source == "oracle"):
             raise ValueError("MapExpert: bev_truth (B, 3, Hs, Ws), the ground-truth raster, is given "
                              "exactly when ModelConfig.bev_source is 'oracle'")
@@ -316,12 +344,15 @@ class MapExpert(nn.Module):
 
     def forward(self, images: Tensor, ego2img: Tensor, ego2global: Tensor, scenes: list[str],
                 state: State | None = None, bev_truth: Tensor | None = None,
-                dn_targets: DNTargets | None = None) -> tuple[FrameOutput, State]:
+                dn_targets: DNTargets | None = None,
+                lidar: tuple[Tensor, Tensor] | None = None) -> tuple[FrameOutput, State]:
         """images (B, N, 3, H, W) in [0, 1]; ego2img (B, N, 4, 4); ego2global (B, 4, 4) float64;
         scenes: B scene names; state: the previous frame's State or None (first frame);
         bev_truth (B, 3, Hs, Ws): the ground-truth raster, only with bev_source="oracle";
-        dn_targets: the frame's ground truth, read only in training with dn_groups > 0."""
-        self._check(images, ego2img, ego2global, scenes, state, bev_truth)
+        dn_targets: the frame's ground truth, read only in training with dn_groups > 0;
+        lidar: the sweeps, points (B, P, 4) x, y, z, intensity and mask (B, P) True for real
+        points (data.stack_sweeps), only with modality lidar or fusion."""
+        self._check(images, ego2img, ego2global, scenes, state, bev_truth, lidar)
         B, N, _, H, W = images.shape
         dev = images.device
         ego2global = ego2global.double()
@@ -338,14 +369,16 @@ class MapExpert(nn.Module):
                             t.src.masked_fill(~keep[:, None], -1))
             next_id = state.next_id.masked_fill(~keep, 0)
 
-        if bev_truth is None:
+        bev = self.truth_bev(bev_truth.to(images.dtype)) if bev_truth is not None else None  # the diagnostic
+        if bev_truth is None and self.cfg.modality != "lidar":
             if state is not None:       # the encoder's BEV queries start from the aligned previous BEV
                 prev, prev_valid = align_bev(state.bev, state.ego2global, ego2global, self.cfg.roi)
                 prev_valid = prev_valid & keep.view(B, 1, 1, 1)
             feats = self.backbone(((images.flatten(0, 1) - self.pixel_mean) / self.pixel_std))
-            bev = self.encoder(feats, ego2img, (H, W), prev, prev_valid)    # F_t
-        else:
-            bev = self.truth_bev(bev_truth.to(images.dtype))               # F_t, the diagnostic
+            bev = self.encoder(feats, ego2img, (H, W), prev, prev_valid)    # F_t of the cameras
+        if lidar is not None:           # Table 7: F_t of the LiDAR, or both fused (lidar.py)
+            lidar_bev = self.lidar(lidar[0].to(images.dtype), lidar[1])
+            bev = lidar_bev if self.fuser is None else self.fuser(bev, lidar_bev)
         bev, memory = self.fusion(bev, ego2global, memory)               # C_t
         seg = self.seg_head(bev)
         score = cell_scores(seg, bev.shape[-2:]) if self.cfg.query_select else None   # query selection

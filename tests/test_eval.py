@@ -325,8 +325,8 @@ class PerfectModel(nn.Module):
                         for s, n in source.scenes() for i in range(n)]
         self.roi, self.calls, self.junk = roi, [], junk
 
-    def forward(self, images, ego2img, ego2global, scenes, state, bev_truth):
-        assert bev_truth is None                        # a camera model gets no ground-truth raster
+    def forward(self, images, ego2img, ego2global, scenes, state, bev_truth, lidar=None):
+        assert bev_truth is None and lidar is None      # a camera model gets no raster and no sweep
         self.calls.append((scenes[0], state))
         els = list(self.answers[len(self.calls) - 1])
         if self.junk and len(self.calls) == 1:

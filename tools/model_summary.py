@@ -3,6 +3,7 @@ paper's "sparse expression"), BEV and query sizes, and, with --bench, inference 
 
     python -m tools.model_summary --preset toy                      # parameters per component
     python -m tools.model_summary --preset toy --bench --threads 1  # + inference frames/s, batch 1
+    python -m tools.model_summary --preset toy --set model.modality=fusion   # with the LiDAR branch
 """
 from __future__ import annotations
 
@@ -13,15 +14,21 @@ import time
 import torch
 from torch import Tensor
 
+from config import make_config
 from experts import param_counts
-from mapexpert import PRESETS, MapExpert, ModelConfig, get_config
+from mapexpert import PRESETS, MapExpert, ModelConfig
 
 
 def component_params(model: MapExpert) -> list[tuple[str, int, int]]:
     """(name, total, active) parameters per component, the paper's sparse expression."""
     d = model.decoder
-    parts = ([("backbone (ResNet + FPN)", model.backbone), ("BEV encoder", model.encoder)]
-             if model.cfg.bev_source == "cameras" else [("BEV from the ground truth", model.truth_bev)])
+    parts = [("BEV from the ground truth", model.truth_bev)] if model.cfg.bev_source == "oracle" else []
+    if model.cfg.bev_source == "cameras" and model.cfg.modality != "lidar":
+        parts += [("backbone (ResNet + FPN)", model.backbone), ("BEV encoder", model.encoder)]
+    if model.cfg.modality != "camera":
+        parts.append(("LiDAR pillars", model.lidar))
+    if model.fuser is not None:
+        parts.append(("camera + LiDAR fuser", model.fuser))
     parts += [("temporal fusion", model.fusion)]
     parts += [(f"decoder layer {i}", layer) for i, layer in enumerate(d.layers)]
     parts += [("decoder queries / pose / heads", [d.input_proj, d.query_embed, d.ref_embed, d.pose_update,
@@ -46,16 +53,19 @@ def summary(cfg: ModelConfig) -> None:
     total, active = param_counts(model)
     print(f"{'all':34s} {total:12,d} {active:12,d}")
     rx, ry = cfg.roi
-    if cfg.bev_source == "cameras":
+    if cfg.bev_source == "cameras" and cfg.modality != "lidar":
         print(f"images: {cfg.num_cams} x 3 x {cfg.image_size[0]} x {cfg.image_size[1]}; FPN strides "
-              f"{model.backbone.strides}, {cfg.bev_dim} channels")
+              f"{model.backbone.strides}, {cfg.bev_dim} channels; encoder pillars of {cfg.pillar_points} "
+              f"point(s) in z {cfg.pillar_z}")
     print(f"BEV: {cfg.bev_h} x {cfg.bev_w} cells of {rx / cfg.bev_w:.2f} x {ry / cfg.bev_h:.2f} m over "
-          f"{rx:g} x {ry:g} m, {cfg.bev_dim} channels; pillars of {cfg.pillar_points} point(s) in z "
-          f"{cfg.pillar_z}")
+          f"{rx:g} x {ry:g} m, {cfg.bev_dim} channels")
     print(f"queries: {cfg.max_tracks} track slots + {cfg.num_queries} fresh = "
           f"{cfg.max_tracks + cfg.num_queries} x {cfg.num_points} points, width {cfg.dec_dim}, "
           f"{cfg.decoder_layers} layers, " + (f"{cfg.num_experts} experts top-{cfg.top_k}" if cfg.use_experts
                                               else "dense SwiGLU") + f" (hidden {cfg.expert_hidden})")
+    if cfg.modality != "camera":
+        print(f"LiDAR: pillars of {rx / cfg.bev_w / cfg.lidar_scale:.2f} m, {cfg.lidar_dim} channels, "
+              f"z in {cfg.lidar_z}; modality {cfg.modality}")
     print(f"fusion: {cfg.fusion}; slice branch: {'on' if cfg.use_slice else 'off'}; seg {cfg.seg_shape}")
 
 
@@ -93,6 +103,11 @@ def bench(cfg: ModelConfig, frames: int, warmup: int) -> float:
     H, W = cfg.image_size
     images = torch.rand(1, cfg.num_cams, 3, H, W, device=device)
     e2i = ring_cameras(cfg.num_cams, cfg.image_size)[None].float().to(device)
+    sweep = None        # a LiDAR model reads a sweep: 30,000 points over the ROI, near the ground
+    if cfg.modality != "camera":
+        xyz = (torch.rand(1, 30_000, 3, device=device) - 0.5) * torch.tensor([*cfg.roi, 0.4], device=device)
+        sweep = (torch.cat([xyz, torch.rand(1, 30_000, 1, device=device)], -1),
+                 torch.ones(1, 30_000, dtype=torch.bool, device=device))
     what = (torch.cuda.get_device_name(device) if device.type == "cuda"
             else f"{torch.get_num_threads()} threads")
     print(f"bench: device {device} ({what}), input 1 x {cfg.num_cams} x 3 x {H} x {W}, "
@@ -106,7 +121,7 @@ def bench(cfg: ModelConfig, frames: int, warmup: int) -> float:
             t0 = time.perf_counter()
         pose = torch.eye(4, dtype=torch.float64, device=device)[None].clone()
         pose[0, 0, 3] = 0.5 * i                                             # drive 0.5 m per frame
-        _, state = model(images, e2i, pose, ["bench"], state)
+        _, state = model(images, e2i, pose, ["bench"], state, lidar=sweep)
         if i >= warmup and (i - warmup) % max(frames // 4, 1) == 0:
             done = i - warmup + 1
             el = time.perf_counter() - t0
@@ -131,10 +146,13 @@ def main(argv=None) -> None:
     p.add_argument("--frames", type=int, default=10, help="--bench: timed frames (default 10)")
     p.add_argument("--warmup", type=int, default=2, help="--bench: untimed frames first (default 2)")
     p.add_argument("--threads", type=int, help="torch.set_num_threads for a CPU bench (default: torch's)")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="model.FIELD=VALUE",
+                   help="override a model field as train.py's --set does, repeatable, e.g. "
+                   "--set model.modality=fusion")
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    cfg = get_config(args.preset)
+    cfg = make_config(args.preset, args.sets).model
     summary(cfg)
     if args.bench:
         bench(cfg, args.frames, args.warmup)

@@ -4,7 +4,7 @@ Paper: "Modality Evaluation" (Table 7) trains MapExpert on LiDAR and on camera +
 not say how its LiDAR BEV is made. This project takes PointPillars' pillar encoder (Lang et al.,
 CVPR 2019) in plain PyTorch and MapTR's fuser (docs/references.md §11). One frame:
 
-    points (B, P, 4): x, y, z (ego metres), intensity; padding marked by a mask (B, P)
+    points (B, P, 4): x, y, z (ego metres), intensity in [0, 1]; padding marked by a mask (B, P)
         --grouped into pillars: the cells of a grid `scale` times finer than the BEV's, on the
           same layout (docs/conventions.md, "BEV layout"); points outside the ROI or lidar_z dropped-->
     per point 9 features: x, y, z, intensity, offsets from its pillar's mean (3) and from its
@@ -15,8 +15,8 @@ CVPR 2019) in plain PyTorch and MapTR's fuser (docs/references.md §11). One fra
 
 `model.modality` (mapexpert.py) picks F_t: "camera" (the paper's model), "lidar" (L_t) or "fusion"
 (ConvFuser: concat(camera F_t, L_t) -> conv3x3-BN-ReLU, as MapTR's). The rest of the model (LWMD,
-decoder, heads) is unchanged. The branch reads one sweep per frame: MapTR's LiDAR configurations
-stack 10 sweeps, which nuScenes' 32-beam sweeps need; the toy world's one sweep is dense enough.
+decoder, heads) is unchanged. The branch reads one sweep per frame, where MapTR's fusion stacks 10
+(and voxelises them for a sparse 3-D encoder): pillars are what plain PyTorch does well.
 """
 from __future__ import annotations
 

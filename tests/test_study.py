@@ -85,7 +85,7 @@ def test_help_lists_the_studies_and_bad_flags_are_named(capsys):
     with pytest.raises(SystemExit):
         study.main(["--help"])
     out = capsys.readouterr().out
-    assert all(name in out for name in ("table5", "table6", "fig3", "table8"))
+    assert all(name in out for name in ("table5", "table6", "fig3", "table7", "table8"))
     with pytest.raises(SystemExit):
         study.main(["table5", "--out", "x"])                                 # no budget
     assert "--minutes" in capsys.readouterr().err

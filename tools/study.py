@@ -7,10 +7,11 @@ lands in a markdown table beside the paper's numbers, with a bar chart of mAP.
     python -m tools.study table6 --steps 1 --eval-frames 2 --set toy.val_scenes=1 --out /tmp/t6
 
 Studies (STUDIES; `--help` lists them): table5 (the ablation, rows 0-4), table6 (decoder layers
-1-4), fig3 (experts per layer 3, 4, 8, 16 at top-1, 2, 3), table8 (router jitter, trained with it
-as the paper did, and switched on at evaluation only for the checkpoint trained with the default
-jitter, eval.py --jitter). The paper's numbers are from nuScenes (original split; Tables 6 and 8
-and Fig. 3 at 20 epochs), so only the direction of the effects can compare with the toy world.
+1-4), fig3 (experts per layer 3, 4, 8, 16 at top-1, 2, 3), table7 (camera, LiDAR, camera + LiDAR:
+model.modality), table8 (router jitter, trained with it as the paper did, and switched on at
+evaluation only for the checkpoint trained with the default jitter, eval.py --jitter). The
+paper's numbers are from nuScenes (original split; Tables 6, 7 and 8 and Fig. 3 at 20 epochs), so
+only the direction of the effects can compare with the toy world.
 
 Each row and seed lives in OUT/ROW_sSEED/: train.py's run folder (ckpt.pt, train.jsonl,
 config.json) and eval.py's metrics.json (written last). A row with metrics.json is finished and
@@ -86,12 +87,17 @@ TABLE8 = ([Row(f"train_j{s:g}", f"trained with jitter {s:g}", (f"model.jitter_st
            for s, p in zip(JITTERS, TABLE8_PAPER, strict=True)]
           + [Row(f"eval_j{s:g}", f"jitter {s:g} at evaluation only", of=f"train_j{JITTER_STD:g}", jitter=s)
              for s in JITTERS])
+TABLE7 = [Row(m, label, (f"model.modality={m}",), _paper(*p)) for m, label, p in (
+    ("camera", "camera (the paper's model)", (38.7, 38.5, 41.8, 39.7)),
+    ("lidar", "LiDAR (pillars, lidar.py)", (41.2, 39.9, 45.4, 42.2)),
+    ("fusion", "camera + LiDAR (ConvFuser)", (43.5, 44.3, 48.2, 45.3)))]
 STUDIES = {   # name -> (title, rows, where the paper's numbers come from)
     "table5": ("Table 5: ablation of the components", TABLE5, "Table 5, nuScenes original split"),
     "table6": ("Table 6: sparse expert decoder layers", TABLE6,
                "Table 6, nuScenes original split, 20 epochs"),
     "fig3": ("Fig. 3: expert quota (experts per layer x top-k)", FIG3,
              "Fig. 3 gives no numbers (a plot; its peak: 8 experts, top-2), nuScenes, 20 epochs"),
+    "table7": ("Table 7: modality", TABLE7, "Table 7, nuScenes, 20 epochs"),
     "table8": ("Table 8: router jitter", TABLE8, "Table 8 (one row, jitter as trained), nuScenes, 20 epochs"),
 }
 

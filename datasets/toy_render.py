@@ -224,6 +224,43 @@ def _regions(rig: Rig, corners: np.ndarray, ss: int) -> list[list[tuple]]:
     return out
 
 
+def ray_box(o: np.ndarray, d: np.ndarray, x: float, y: float, yaw: float, length: float, width: float,
+            height: float) -> tuple[np.ndarray, np.ndarray, tuple]:
+    """Where rays o + t d (origin o (3,), directions d (..., 3), ego frame) enter a box standing on
+    the ground: centre (x, y), heading yaw, length x width x height metres (the slab test).
+
+    Returns t (...) (inf where a ray misses, or starts inside or past the box), the face entered
+    (...) (0: front/back, 1: sides, 2: top/bottom: the slab entered last) and the directions in the
+    box frame (3 arrays (...)), whose signs give that face's outward normal (the cameras' shading).
+    """
+    cb, sb = math.cos(yaw), math.sin(yaw)
+    bounds = ((-length / 2, length / 2), (-width / 2, width / 2), (0.0, height))
+    ox, oy = o[0] - x, o[1] - y
+    ol = (cb * ox + sb * oy, -sb * ox + cb * oy, o[2])  # ray in the box frame
+    dl = (cb * d[..., 0] + sb * d[..., 1], -sb * d[..., 0] + cb * d[..., 1], d[..., 2])
+    with np.errstate(divide="ignore", invalid="ignore"):  # slab test, axis by axis
+        ts = [((lo - ol[k]) / dl[k], (hi - ol[k]) / dl[k]) for k, (lo, hi) in enumerate(bounds)]
+    near = [np.minimum(a, b) for a, b in ts]  # entry into each slab
+    t_near = np.maximum(np.maximum(near[0], near[1]), near[2])
+    t_far = np.minimum(np.minimum(*(np.maximum(a, b) for a, b in ts[:2])), np.maximum(*ts[2]))
+    face = np.where(near[2] == t_near, 2, np.where(near[0] == t_near, 0, 1))
+    return np.where((t_near <= t_far) & (t_near > 0), t_near, np.inf), face, dl
+
+
+def ray_cylinder(o: np.ndarray, d: np.ndarray, x: float, y: float, radius: float,
+                 height: float) -> np.ndarray:
+    """Where rays o + t d (origin o (3,), directions d (..., 3), ego frame) enter the side of an
+    upright cylinder on the ground (axis at (x, y), radius and height metres): t (...), inf where
+    a ray misses the side between z = 0 and height, or starts inside it."""
+    ox, oy = o[0] - x, o[1] - y
+    qa = d[..., 0] ** 2 + d[..., 1] ** 2  # |o + t d - axis|^2 = radius^2, a quadratic in t
+    qb = 2 * (ox * d[..., 0] + oy * d[..., 1])
+    disc = qb ** 2 - 4 * qa * (ox ** 2 + oy ** 2 - radius ** 2)
+    t_hit = (-qb - np.sqrt(np.maximum(disc, 0))) / (2 * np.maximum(qa, 1e-12))
+    z = o[2] + t_hit * d[..., 2]
+    return np.where((disc > 0) & (t_hit > 0) & (z > 0) & (z < height), t_hit, np.inf)
+
+
 def _draw_occluders(img: np.ndarray, scene: Scene, rig: Rig, index: int, cfg: ToyConfig) -> None:
     """Vehicles (boxes with a ground shadow) and poles/trees (cylinders) into img (N, hs, ws, 3).
 
@@ -263,23 +300,14 @@ def _draw_occluders(img: np.ndarray, scene: Scene, rig: Rig, index: int, cfg: To
     for (bx, by, byaw, length, width, height, rgb), regs in zip(boxes, regions, strict=False):
         cb, sb = math.cos(byaw), math.sin(byaw)
         sun_l = (cb * sun[0] + sb * sun[1], -sb * sun[0] + cb * sun[1], sun[2])  # box frame
-        bounds = ((-length / 2, length / 2), (-width / 2, width / 2), (0.0, height))
         for cam, i0, i1, j0, j1 in regs:
             sl = (cam, slice(i0, i1), slice(j0, j1))
-            o, d = rig.origins[cam], rig.dirs[sl]
-            ox, oy = o[0] - bx, o[1] - by
-            ol = (cb * ox + sb * oy, -sb * ox + cb * oy, o[2])  # ray in the box frame
-            dl = (cb * d[..., 0] + sb * d[..., 1], -sb * d[..., 0] + cb * d[..., 1], d[..., 2])
-            with np.errstate(divide="ignore", invalid="ignore"):  # slab test, axis by axis
-                ts = [((lo - ol[k]) / dl[k], (hi - ol[k]) / dl[k]) for k, (lo, hi) in enumerate(bounds)]
-            near = [np.minimum(a, b) for a, b in ts]  # entry into each slab
-            t_near = np.maximum(np.maximum(near[0], near[1]), near[2])
-            t_far = np.minimum(np.minimum(*(np.maximum(a, b) for a, b in ts[:2])), np.maximum(*ts[2]))
-            hit = np.nonzero((t_near <= t_far) & (t_near > 0) & (t_near < depth[sl]))
+            o = rig.origins[cam]
+            t_box, face_all, dl = ray_box(o, rig.dirs[sl], bx, by, byaw, length, width, height)
+            hit = np.nonzero(t_box < depth[sl])
             if not len(hit[0]):
                 continue
-            tn = t_near[hit]
-            face = np.where(near[2][hit] == tn, 2, np.where(near[0][hit] == tn, 0, 1))  # slab entered last
+            tn, face = t_box[hit], face_all[hit]
             lam = np.choose(face, [-np.sign(dl[0][hit]) * sun_l[0], -np.sign(dl[1][hit]) * sun_l[1],
                                    np.full(len(tn), sun_l[2])])
             col = rgb[None] * (0.45 + 0.55 * np.clip(lam, 0, 1))[:, None]
@@ -293,15 +321,11 @@ def _draw_occluders(img: np.ndarray, scene: Scene, rig: Rig, index: int, cfg: To
         for cam, i0, i1, j0, j1 in regs:
             sl = (cam, slice(i0, i1), slice(j0, j1))
             o, d = rig.origins[cam], rig.dirs[sl]
-            ox, oy = o[0] - cx, o[1] - cy
-            qa = d[..., 0] ** 2 + d[..., 1] ** 2
-            qb = 2 * (ox * d[..., 0] + oy * d[..., 1])
-            disc = qb ** 2 - 4 * qa * (ox ** 2 + oy ** 2 - radius ** 2)
-            t_hit = (-qb - np.sqrt(np.maximum(disc, 0))) / (2 * np.maximum(qa, 1e-12))
-            z = o[2] + t_hit * d[..., 2]
-            hit = np.nonzero((disc > 0) & (t_hit > 0) & (z > 0) & (z < height) & (t_hit < depth[sl]))
+            t_cyl = ray_cylinder(o, d, cx, cy, radius, height)
+            hit = np.nonzero(t_cyl < depth[sl])
             if len(hit[0]):
-                th = t_hit[hit]
+                th = t_cyl[hit]
+                ox, oy = o[0] - cx, o[1] - cy
                 lam = ((ox + th * d[..., 0][hit]) * sun[0] + (oy + th * d[..., 1][hit]) * sun[1]) / radius
                 img[sl][hit] = rgb[None] * (0.45 + 0.55 * np.clip(lam, 0, 1))[:, None]
                 depth[sl][hit] = th

@@ -72,7 +72,8 @@ def _save(fig, path: str) -> str:
 
 def plot_frame_truth(frame, roi, seg_shape, path: str, names=None) -> str:
     """The camera images with the ground truth projected, and the BEV ground truth: polylines,
-    their 20 arc-length samples, instance ids, over the segmentation raster (data.rasterize)."""
+    their 20 arc-length samples, instance ids, over the segmentation raster (data.rasterize) and
+    the LiDAR sweep where the frame has one (coloured by intensity)."""
     fig, grid, cols = _figure(frame, 2, 4.0, 2.6)
     _draw_cameras(fig, grid, cols, frame, [(e.cls, e.points) for e in frame.elements], names)
     ax = fig.add_subplot(grid[:, cols:])
@@ -81,6 +82,9 @@ def plot_frame_truth(frame, roi, seg_shape, path: str, names=None) -> str:
     for k, colour in enumerate(CLASS_COLORS):
         rgb[seg[k] > 0] = 0.6 + 0.4 * np.array(matplotlib.colors.to_rgb(colour))
     ax.imshow(rgb, extent=(-roi[0] / 2, roi[0] / 2, -roi[1] / 2, roi[1] / 2))
+    if frame.lidar is not None:                                                # (P, 4) x, y, z, intensity
+        pts = frame.lidar.numpy()
+        ax.scatter(pts[:, 0], pts[:, 1], c=pts[:, 3], s=0.5, cmap="viridis", vmin=0, vmax=1, linewidths=0)
     for el in frame.elements:
         fixed = resample_polylines(np.asarray(el.points, dtype=np.float64)[None], NUM_POINTS)[0]
         ax.plot(el.points[:, 0], el.points[:, 1], color=CLASS_COLORS[el.cls], lw=1.5)

@@ -18,6 +18,7 @@ CAMERA_RIG = {
     "CAM_BACK_LEFT": (1.04, 0.48, 110.0, 70.0),
     "CAM_BACK_RIGHT": (1.04, -0.48, -110.0, 70.0),
 }
+LIDAR_TOP = (0.94, 0.00, 1.84)  # x, y, z metres of the spinning LiDAR on the ego (nuScenes' LIDAR_TOP)
 TILE = 512  # side of the world-fixed ground noise tile (texels) that each scene reads at an offset
 
 
@@ -41,6 +42,11 @@ class ToyConfig:
     noise: float = 1.0  # scale of lighting, colour, texture and sensor noise (0: clean images)
     occluders: float = 1.0  # scale of the number of vehicles and poles (0: none)
     cache_scenes: int = 8  # scenes (geometry + texture) kept per process
+    lidar_beams: int = 32  # LiDAR beams (channels), elevations evenly over lidar_elevation
+    lidar_elevation: tuple[float, float] = (-30.0, 10.0)  # lowest, highest beam, degrees (HDL-32E-like)
+    lidar_azimuths: int = 360  # LiDAR firings per revolution (azimuth steps)
+    lidar_range: float | None = None  # metres of the farthest LiDAR return; None: the render range
+    kerb_height: float = 0.15  # metres the kerbside (verge, islands, kerbs) stands above the road, LiDAR only
 
     def __post_init__(self):
         self.cameras = tuple(self.cameras)
@@ -55,7 +61,8 @@ class ToyConfig:
         for name in ("cam_height", "frame_dt", "texel", "max_speed"):
             need(getattr(self, name) > 0, name, "must be > 0")
         need(0 <= self.cam_pitch < 60, "cam_pitch", "must be in [0, 60) degrees")
-        for name in ("train_scenes", "val_scenes", "frames_per_scene", "supersample", "cache_scenes"):
+        for name in ("train_scenes", "val_scenes", "frames_per_scene", "supersample", "cache_scenes",
+                     "lidar_beams", "lidar_azimuths"):
             need(getattr(self, name) >= 1, name, "must be >= 1")
         need(self.train_seed >= 0, "train_seed", "must be >= 0")
         need(self.val_seed >= 0, "val_seed", "must be >= 0")
@@ -65,6 +72,12 @@ class ToyConfig:
         need(self.render_range is None or self.render_range > 0, "render_range", "must be > 0 or None")
         need(self.noise >= 0, "noise", "must be >= 0")
         need(self.occluders >= 0, "occluders", "must be >= 0")
+        el = self.lidar_elevation
+        need(isinstance(el, (tuple, list)) and len(el) == 2 and -90 < el[0] <= el[1] < 90, "lidar_elevation",
+             "must be (low, high) degrees with -90 < low <= high < 90")
+        self.lidar_elevation = (float(el[0]), float(el[1]))
+        need(self.lidar_range is None or self.lidar_range > 0, "lidar_range", "must be > 0 or None")
+        need(0 <= self.kerb_height < LIDAR_TOP[2], "kerb_height", f"must be in [0, {LIDAR_TOP[2]}) metres")
 
 
 TOY_PRESETS = {

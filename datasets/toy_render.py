@@ -112,6 +112,14 @@ def _ground_texture(scene: Scene, cfg: ToyConfig, reach: list[float], poses: np.
     return levels
 
 
+def read_ground(level: tuple, gx: np.ndarray, gy: np.ndarray, res: float) -> np.ndarray:
+    """The palette indices (...) of one level (texels, W, x0, y1) of `_ground_texture`, of texels
+    `res` metres, at the global points (gx, gy) (...); points off the raster clamp to its ends."""
+    tex, width, x0, y1 = level
+    flat = ((y1 - gy) / res).astype(np.int32) * width + ((gx - x0) / res).astype(np.int32)
+    return tex[np.clip(flat, 0, len(tex) - 1)]
+
+
 class Rig:
     """Per-sample camera rays of a config, fixed for every frame (the cameras are rigid on the ego
     and the world is flat, so the ground point each ray hits is fixed in the ego frame), for
@@ -343,10 +351,9 @@ def render(scene: Scene, rig: Rig, index: int, cfg: ToyConfig) -> np.ndarray:
     c, s = math.cos(yaw), math.sin(yaw)
     gx, gy = c * rig.g_x - s * rig.g_y + x, s * rig.g_x + c * rig.g_y + y  # ground hits, global
     ink = np.empty(len(gx), dtype=np.uint8)
-    for lev, (tex, width, x0, y1) in enumerate(sh["chunks"][chunk]):  # the level that fits the footprint
-        a, b, res = rig.g_level[lev], rig.g_level[lev + 1], cfg.texel * 2 ** lev
-        flat = ((y1 - gy[a:b]) / res).astype(np.int32) * width + ((gx[a:b] - x0) / res).astype(np.int32)
-        ink[a:b] = tex[np.clip(flat, 0, len(tex) - 1)]
+    for lev, level in enumerate(sh["chunks"][chunk]):  # the level that fits the footprint
+        a, b = rig.g_level[lev], rig.g_level[lev + 1]
+        ink[a:b] = read_ground(level, gx[a:b], gy[a:b], cfg.texel * 2 ** lev)
     col, row = (gx / cfg.texel).astype(np.int32), (gy / cfg.texel).astype(np.int32)
     grain = sh["tile"][(row & (TILE - 1)) * TILE + (col & (TILE - 1))] * sh["keep"]  # world-fixed noise
     buf = sh["buf"]

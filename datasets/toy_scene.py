@@ -116,6 +116,7 @@ class Scene:
     drawing: dict  # ground drawing lists: drivable ring, kerbs, islands, paint lines, zebra quads
     look: dict  # colours and lighting of the scene
     texture: dict | None = None  # ground texture and shading constants, built on the first render
+    lidar_ground: dict | None = None  # chunk -> the LiDAR's ground raster, built on the first sweep
 
 
 class _SceneBuilder:

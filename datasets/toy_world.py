@@ -4,10 +4,11 @@ MapExpert (§Experiments) trains and evaluates on nuScenes and Argoverse 2; this
 on a toy world that a laptop CPU can generate on the fly and that returns the same sample schema
 (data.py). `ToyWorld` is the FrameSource of one split: scenes come from disjoint seed ranges per
 split (our "geographic" split), each scene's road layout, map elements, ego trajectory and
-occluders from its seed (toy_scene.py), and every frame's images from the camera renderer
-(toy_render.py). Like the real sources it takes the run's ROI and image size (ModelConfig); its
-own settings are `ToyConfig` (toy_scene.py), with the named presets below. Scenes are generated on
-access and a few are cached, so any frame can be read in any order and is the same every time.
+occluders from its seed (toy_scene.py), every frame's images from the camera renderer
+(toy_render.py) and, when asked for, its LiDAR sweep (toy_lidar.py). Like the real sources it
+takes the run's ROI and image size (ModelConfig); its own settings are `ToyConfig` (toy_scene.py),
+with the named presets below. Scenes are generated on access and a few are cached, so any frame
+can be read in any order and is the same every time.
 
 `python -m tools.toy_data --preview OUT.png`, `--stats N` and `--bench` show, count and time it.
 """
@@ -21,6 +22,7 @@ import torch
 
 from data import Frame, MapElement, clip_elements
 from datasets.toy_config import ToyConfig
+from datasets.toy_lidar import Scanner, sweep
 from datasets.toy_render import Rig, camera_rig, render
 from datasets.toy_scene import Scene, make_scene
 
@@ -30,12 +32,13 @@ class ToyWorld:
     demand and the last `cfg.cache_scenes` are cached, so `frame(scene, i)` is cheap in a scene.
 
     roi (x extent, y extent) metres: elements are cut to it; image_size (H, W): every camera
-    image. Both are the run's (ModelConfig.roi / image_size), as for the real sources.
+    image. Both are the run's (ModelConfig.roi / image_size), as for the real sources. lidar:
+    every frame also carries its LiDAR sweep (Frame.lidar); without it none is computed.
     """
 
     def __init__(self, cfg: ToyConfig, split: str = "train", *, roi: tuple[float, float],
-                 image_size: tuple[int, int]):
-        self.cfg, self.roi, self.image_size = cfg, tuple(roi), tuple(image_size)
+                 image_size: tuple[int, int], lidar: bool = False):
+        self.cfg, self.roi, self.image_size, self.lidar = cfg, tuple(roi), tuple(image_size), lidar
         if split not in ("train", "val"):
             raise ValueError(f"split: must be 'train' or 'val', got {split!r}")
         corner = math.hypot(*self.roi) / 2  # the farthest ROI point from the ego
@@ -48,6 +51,7 @@ class ToyWorld:
         k, c2e = camera_rig(cfg, self.image_size)
         self.intrinsics, self.cam2ego = torch.from_numpy(k), torch.from_numpy(c2e)
         self._rig: Rig | None = None  # built on the first render (in each DataLoader worker)
+        self._scanner: Scanner | None = None  # built on the first sweep
         self._cache: OrderedDict[str, Scene] = OrderedDict()
 
     def scenes(self) -> list[tuple[str, int]]:
@@ -94,7 +98,16 @@ class ToyWorld:
         return Frame(images=torch.from_numpy(images), intrinsics=self.intrinsics.clone(),
                      cam2ego=self.cam2ego.clone(), ego2global=torch.from_numpy(self.ego2global(scene, index)),
                      scene=scene, frame=index, timestamp=index * self.cfg.frame_dt,
-                     elements=self.elements(scene, index))
+                     elements=self.elements(scene, index),
+                     lidar=self.sweep(scene, index) if self.lidar else None)
+
+    def sweep(self, scene: str, index: int) -> torch.Tensor:
+        """The LiDAR sweep of a frame (toy_lidar.py): (P, 4) float32 x, y, z ego metres, intensity
+        in [0, 1], out to cfg.lidar_range (None: the render range)."""
+        if self._scanner is None:
+            reach = self.render_range if self.cfg.lidar_range is None else self.cfg.lidar_range
+            self._scanner = Scanner(self.cfg, reach)
+        return torch.from_numpy(sweep(self.scene(scene), self._scanner, self._check(index), self.cfg))
 
     def _check(self, index: int) -> int:
         if not 0 <= index < self.cfg.frames_per_scene:

@@ -1,8 +1,9 @@
 """The toy world from the command line: preview a frame, count its elements, time its generation.
 
     python -m tools.toy_data --preview preview.png   # six cameras + the BEV ground truth with ids
+    python -m tools.toy_data --preview p.png --lidar # ... and the LiDAR sweep in the BEV panel
     python -m tools.toy_data --stats 20              # elements per frame and class over 20 scenes
-    python -m tools.toy_data --bench                 # frames generated per second on one core
+    python -m tools.toy_data --bench                 # frames per second on one core, without/with LiDAR
 
 The world is the one `python train.py --preset toy` trains on: the same run configuration
 (config.make_config) with the same `--set SECTION.FIELD=VALUE` overrides, e.g.
@@ -44,20 +45,29 @@ def element_stats(world: ToyWorld, num_scenes: int) -> None:
 
 def bench(clips: ClipDataset, num_frames: int) -> None:
     """Print the frames generated per second on one thread (--bench): the scenes of the clips'
-    toy world in order, then shuffled clips as training reads them; the last line is the figure,
-    frames per CPU second."""
+    toy world in order, without and with the LiDAR sweep, then shuffled clips as training reads
+    them; the last line is the figure, frames per CPU second."""
     torch.set_num_threads(1)
     world, t = clips.source, clips.clip_len
     scenes, n = world.scenes(), num_frames
     world.frame(scenes[0][0], 0)  # builds the camera rays once, as every DataLoader worker does
     order = [(name, i) for name, k in scenes for i in range(k)]
     seq = _progress(n, lambda j: world.frame(*order[j % len(order)]), "sequential frames")
+    both = None
+    if not world.lidar:  # the same from a fresh world (no scene cached) that adds the sweeps
+        lidar = ToyWorld(world.cfg, world.split, roi=world.roi, image_size=world.image_size, lidar=True)
+        lidar.frame(scenes[0][0], 0)  # builds the camera rays and the LiDAR beams
+        both = _progress(n, lambda j: lidar.frame(*order[j % len(order)]), "frames with LiDAR")
     pick = np.random.default_rng(0).permutation(len(clips))  # 8 of 400 scenes cached
     rand = _progress(max(1, n // t), lambda j: clips[int(pick[j % len(pick)])], "shuffled clips")
     cfg = world.cfg
     print(f"image {world.image_size} x {len(cfg.cameras)} cameras, supersample {cfg.supersample}, one thread")
     print(f"scenes in order (a new scene every {cfg.frames_per_scene} frames): {seq[0]:.1f} frames/s "
-          f"wall, {seq[1]:.1f} per CPU second")
+          f"wall, {seq[1]:.1f} per CPU second" + (" (with LiDAR)" if world.lidar else ""))
+    if both:
+        print(f"the same with LiDAR sweeps ({cfg.lidar_beams} beams x {cfg.lidar_azimuths} azimuths, "
+              f"{len(lidar.sweep(*order[0]))} points in the first): {both[0]:.1f} frames/s wall, "
+              f"{both[1]:.1f} per CPU second")
     print(f"shuffled clips of {t} frames (a new scene nearly every clip, as training reads): "
           f"{rand[0] * t:.1f} frames/s wall; frames per CPU second (one core):")
     print(f"{rand[1] * t:.1f} frames/s")
@@ -95,8 +105,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=None,
                         help="scene seed for --preview (default: the split's first scene)")
     parser.add_argument("--frame", type=int, default=0, help="frame index for --preview")
+    parser.add_argument("--lidar", action="store_true",
+                        help="draw the frame's LiDAR sweep in the BEV panel of --preview (by intensity)")
     parser.add_argument("--split", choices=("train", "val"), default="train")
-    parser.add_argument("--bench", action="store_true", help="frames generated per second on one core")
+    parser.add_argument("--bench", action="store_true",
+                        help="frames generated per second on one core, without and with LiDAR")
     parser.add_argument("--bench-frames", type=int, default=300, help="frames to time in --bench")
     parser.add_argument("--stats", type=int, metavar="SCENES", default=0,
                         help="element counts per frame and class over the first SCENES scenes of the split")
@@ -125,6 +138,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.preview:
         name = world.scenes()[0][0]
         f = world.frame(name, args.frame)
+        if args.lidar and f.lidar is None:  # the run's world was not asked for sweeps
+            f.lidar = world.sweep(name, args.frame)
         plot_frame_truth(f, run.model.roi, run.model.seg_shape, args.preview, run.toy.cameras)
         counts = [sum(e.cls == k for e in f.elements) for k in range(3)]
         print(f"wrote {args.preview}: {name} frame {args.frame}, elements "

@@ -93,12 +93,11 @@ def _ground(scene: Scene, scanner: Scanner, index: int, cfg: ToyConfig) -> tuple
         return read_ground(level, c * px - s * py + x, s * px + c * py + y, res)
     ink = ink_at(scanner.xy[..., 0], scanner.xy[..., 1])  # (G, S+1)
     raised = _RAISED[ink]
-    first = np.argmax(raised, axis=1)  # the first sample on a raised texel (0: the top itself)
-    k = np.where(raised.any(1), first, _STEPS)  # none: the road at the last sample
+    first, some = np.argmax(raised, axis=1), raised.any(1)  # the first sample on a raised texel
+    k = np.where(some, first, _STEPS)  # 0: the top itself; none raised: the road at the last sample
     rows = np.arange(len(k))
     t, hit_ink = scanner.t[rows, k], ink[rows, k]
-    cross = np.flatnonzero(k < _STEPS)
-    cross = cross[k[cross] > 0]  # entered a raised texel below the top: a kerb face in between
+    cross = np.flatnonzero(some & (first > 0))  # entered a raised texel below the top: a kerb face
     if len(cross):
         lo, hi = scanner.t[cross, k[cross] - 1], t[cross]
         d = scanner.dirs.reshape(-1, 3)[scanner.ground[cross]]

@@ -276,7 +276,9 @@ def test_every_toy_field_takes_a_set_and_old_checkpoint_configs_are_refused():
             "frames_per_scene": ("9", 9), "train_seed": ("5", 5), "val_seed": ("100", 100),
             "frame_dt": ("0.25", 0.25), "max_speed": ("8", 8.0), "texel": ("0.2", 0.2),
             "render_range": ("70.0", 70.0), "supersample": ("2", 2), "noise": ("0", 0.0),
-            "occluders": ("0.5", 0.5), "cache_scenes": ("2", 2)}
+            "occluders": ("0.5", 0.5), "cache_scenes": ("2", 2), "lidar_beams": ("16", 16),
+            "lidar_elevation": ("-25,5", (-25.0, 5.0)), "lidar_azimuths": ("180", 180),
+            "lidar_range": ("40.0", 40.0), "kerb_height": ("0.2", 0.2)}
     assert set(want) == set(ToyConfig.__dataclass_fields__)
     cfg = config.make_config("toy", ["model.num_cams=2"] + [f"toy.{k}={t}" for k, (t, _) in want.items()])
     assert {k: getattr(cfg.toy, k) for k in want} == {k: v for k, (_, v) in want.items()}

@@ -1,8 +1,9 @@
-"""Toy world, settings: `ToyConfig`, its named presets, and the camera ring it chooses from.
+"""Toy world, settings: `ToyConfig`, its named presets, the camera ring it chooses from and the
+LiDAR's mount.
 
-The toy world's modules import one way, toy_config -> toy_scene -> toy_render -> toy_world, so
-each reads the same settings. The ROI and the image size are not here: they are the run's
-(ModelConfig), passed to toy_world.ToyWorld as the real sources get them.
+The toy world's modules import one way, toy_config -> toy_scene -> toy_render -> toy_lidar ->
+toy_world, so each reads the same settings. The ROI and the image size are not here: they are
+the run's (ModelConfig), passed to toy_world.ToyWorld as the real sources get them.
 """
 from __future__ import annotations
 

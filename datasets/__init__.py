@@ -52,16 +52,18 @@ DATA_PRESETS = {"toy": dict(clip_len=3), "nuscenes": dict(source="nuscenes", cli
 def make_dataset(cfg, subset: str) -> ClipDataset:
     """The ClipDataset of subset "train" | "val" of a run configuration (config.RunConfig): its
     data section picks the source and the clip length, its model section the ROI and image size
-    every source renders or cuts to, and the raster shape of the clips."""
+    every source renders or cuts to, the raster shape of the clips, and whether frames carry
+    LiDAR sweeps (model.modality lidar or fusion)."""
     dc, mc = cfg.data, cfg.model
+    lidar = mc.modality != "camera"                # sweeps are made or read only for a model that reads them
     if dc.source == "toy":
-        source = ToyWorld(cfg.toy, split=subset, roi=mc.roi, image_size=mc.image_size)
+        source = ToyWorld(cfg.toy, split=subset, roi=mc.roi, image_size=mc.image_size, lidar=lidar)
     elif dc.source == "nuscenes":
         from datasets import nuscenes  # real-data sources import shapely / pyarrow, an optional extra
         source = nuscenes.make_source(dc.dataroot, subset=subset, split=dc.split, version=dc.version,
-                                      roi=mc.roi, image_size=mc.image_size)
+                                      roi=mc.roi, image_size=mc.image_size, lidar=lidar)
     else:
         from datasets import argoverse2
         source = argoverse2.make_source(dc.dataroot, subset=subset, split=dc.split, roi=mc.roi,
-                                        image_size=mc.image_size)
+                                        image_size=mc.image_size, lidar=lidar)
     return ClipDataset(source, dc.clip_len, mc.roi, mc.seg_shape, stride=dc.clip_stride)

@@ -8,9 +8,12 @@ import pytest
 import torch
 
 import data
+import eval as ev
+from datasets import make_dataset
 from lidar import ConvFuser, PillarBEV, pillar_index
 from mapexpert import MapExpert, get_config
 from tools.model_summary import ring_cameras
+from training.checkpoint import load_checkpoint
 
 torch.set_num_threads(1)
 ROI = (60.0, 30.0)
@@ -190,3 +193,14 @@ def test_the_model_asks_for_a_sweep_exactly_when_its_modality_reads_one():
         get_config("toy", modality="radar")
     with pytest.raises(ValueError, match="needs modality='camera'"):
         get_config("toy", modality="lidar", bev_source="oracle")
+
+
+def test_a_fusion_model_trains_on_toy_sweeps_and_its_checkpoint_evaluates(tmp_path):
+    from test_train import check_metrics, cli
+    assert cli(tmp_path, "--steps", "2", sets=["model.modality=fusion"])["step"] == 2
+    cfg = load_checkpoint(tmp_path / "ckpt.pt")["config"]
+    val = make_dataset(cfg, "val").source                # a LiDAR model's sources make sweeps
+    sweep = val.frame(*val.scenes()[0][:1], 0).lidar
+    assert sweep.dtype == torch.float32 and sweep.shape[1] == 4 and len(sweep) > 1000
+    ckpt = tmp_path / "ckpt.pt"
+    check_metrics(ev.evaluate_checkpoint(ckpt, tmp_path / "eval", figures=0), ckpt)

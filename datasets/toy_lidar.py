@@ -31,10 +31,10 @@ import numpy as np
 
 from datasets.toy_config import LIDAR_TOP, ToyConfig
 from datasets.toy_render import (
-    _CHUNK,
-    _PALETTE,
-    _boxes_and_cylinders,
-    _ground_texture,
+    CHUNK,
+    PALETTE,
+    boxes_and_cylinders,
+    ground_texture,
     ray_box,
     ray_cylinder,
     read_ground,
@@ -43,8 +43,8 @@ from datasets.toy_scene import Scene
 
 REFLECTIVITY = dict(verge=0.25, asphalt=0.08, island=0.25, kerb=0.4, white=0.85, yellow=0.7)  # by palette
 VEHICLE_REFLECTIVITY, POLE_REFLECTIVITY = 0.5, 0.3
-_RAISED = np.array([k in ("verge", "island", "kerb") for k in _PALETTE])  # palette index -> kerbside
-_REFLECT = np.array([REFLECTIVITY[k] for k in _PALETTE])
+_RAISED = np.array([k in ("verge", "island", "kerb") for k in PALETTE])  # palette index -> kerbside
+_REFLECT = np.array([REFLECTIVITY[k] for k in PALETTE])
 _LEVEL = 1  # the ground texture level read: texels 2^_LEVEL * cfg.texel (0.2 m by default)
 _STEPS = 4  # samples along a beam's way down through the kerbside layer (where it may cross a kerb)
 _BISECT = 6  # bisection steps placing a kerb-face hit, to 1 / (_STEPS * 2^_BISECT) of that way
@@ -80,11 +80,11 @@ def _ground(scene: Scene, scanner: Scanner, index: int, cfg: ToyConfig) -> tuple
     beams: the kerbside top, a kerb face, or the road (the module docstring)."""
     if scene.lidar_ground is None:
         scene.lidar_ground = {}
-    chunk, res = index // _CHUNK, cfg.texel * 2 ** _LEVEL
+    chunk, res = index // CHUNK, cfg.texel * 2 ** _LEVEL
     if chunk not in scene.lidar_ground:  # a raster per chunk of frames, as the cameras'
-        poses = scene.poses[chunk * _CHUNK:(chunk + 1) * _CHUNK]
+        poses = scene.poses[chunk * CHUNK:(chunk + 1) * CHUNK]
         reach = [0.0] * _LEVEL + [scanner.reach]  # only level _LEVEL is drawn
-        scene.lidar_ground[chunk] = _ground_texture(scene, cfg, reach, poses)[_LEVEL]
+        scene.lidar_ground[chunk] = ground_texture(scene, cfg, reach, poses)[_LEVEL]
     level = scene.lidar_ground[chunk]
     x, y, yaw = scene.poses[index]
     c, s = math.cos(yaw), math.sin(yaw)
@@ -121,7 +121,7 @@ def sweep(scene: Scene, scanner: Scanner, index: int, cfg: ToyConfig) -> np.ndar
     t[scanner.ground], refl[scanner.ground] = _ground(scene, scanner, index, cfg)
     t, refl = t.reshape(a_n, b_n), refl.reshape(a_n, b_n)
     o, step = scanner.origin, 2 * np.pi / a_n
-    boxes, cyls = _boxes_and_cylinders(scene, index, scanner.max_range / 0.75)  # poles are kept to 0.75 reach
+    boxes, cyls = boxes_and_cylinders(scene, index, scanner.max_range / 0.75)  # poles are kept to 0.75 reach
     shapes = [(bx, by, math.hypot(ln, wd) / 2, VEHICLE_REFLECTIVITY,
                lambda d, b=(bx, by, byaw, ln, wd, ht): ray_box(o, d, *b)[0])
               for bx, by, byaw, ln, wd, ht, _ in boxes]

@@ -56,7 +56,7 @@ def camera_rig(cfg: ToyConfig, image_size: tuple[int, int]) -> tuple[np.ndarray,
 # ----------------------------------------------------------------------------------------------
 
 _LEVELS = 4  # ground texture levels, texels 1x, 2x, 4x, 8x cfg.texel (a mip pyramid drawn per level)
-_CHUNK = 8  # frames that share one ground texture
+CHUNK = 8  # frames that share one ground texture
 
 
 def _noise_tile() -> np.ndarray:
@@ -75,16 +75,16 @@ def _noise_tile() -> np.ndarray:
     return np.stack([grain / grain.std(), shade], axis=-1).astype(np.float32)
 
 
-_PALETTE = ("verge", "asphalt", "island", "kerb", "white", "yellow")  # ground texel values
+PALETTE = ("verge", "asphalt", "island", "kerb", "white", "yellow")  # ground texel values
 
 
-def _ground_texture(scene: Scene, cfg: ToyConfig, reach: list[float], poses: np.ndarray) -> list[tuple]:
+def ground_texture(scene: Scene, cfg: ToyConfig, reach: list[float], poses: np.ndarray) -> list[tuple]:
     """Rasterise the ground (PIL, palette indices): verge, asphalt, islands, kerbs, paint, zebras.
 
     Level l has texels 2^l * cfg.texel wide and covers every point within reach[l] metres of the
     ego `poses` (F, 3), the farthest any ray reading level l lands, so the fine levels stay
     small. Returns per level (texels (H_l * W_l,) uint8, W_l, x0, y1)."""
-    ink = {k: i for i, k in enumerate(_PALETTE)}
+    ink = {k: i for i, k in enumerate(PALETTE)}
     dr, levels = scene.drawing, []
     for lev, r in enumerate(reach):
         if r <= 0:  # no ray reads this level
@@ -113,7 +113,7 @@ def _ground_texture(scene: Scene, cfg: ToyConfig, reach: list[float], poses: np.
 
 
 def read_ground(level: tuple, gx: np.ndarray, gy: np.ndarray, res: float) -> np.ndarray:
-    """The palette indices (...) of one level (texels, W, x0, y1) of `_ground_texture`, of texels
+    """The palette indices (...) of one level (texels, W, x0, y1) of `ground_texture`, of texels
     `res` metres, at the global points (gx, gy) (...); points off the raster clamp to its ends."""
     tex, width, x0, y1 = level
     flat = ((y1 - gy) / res).astype(np.int32) * width + ((gx - x0) / res).astype(np.int32)
@@ -181,7 +181,7 @@ class Rig:
 
 def _scene_shading(scene: Scene, rig: Rig, cfg: ToyConfig) -> dict:
     """Per-scene constants of the ground shading: palette colours, noise tile, fog, sky; the
-    ground textures are added per chunk of _CHUNK frames as they are first rendered."""
+    ground textures are added per chunk of CHUNK frames as they are first rendered."""
     look = scene.look
     haze = look["haze"].astype(np.float32)
     fog = np.minimum(rig.g_fog * look["fog"] + rig.g_fade, 1)
@@ -190,12 +190,12 @@ def _scene_shading(scene: Scene, rig: Rig, cfg: ToyConfig) -> dict:
     buf[rig.g_level[-1]:] = haze + (look["sky"].astype(np.float32) - haze) * rig.s_mix
     ox, oy = look["tile_offset"]
     return dict(chunks={}, buf=buf,
-                colours=np.array([look[k] for k in _PALETTE], dtype=np.float32),
+                colours=np.array([look[k] for k in PALETTE], dtype=np.float32),
                 tile=np.roll(tile, (-oy, -ox), (0, 1)).astype(np.float32).ravel(),
                 keep=(1 - fog).astype(np.float32), add=(haze * fog[:, None]).astype(np.float32))
 
 
-def _boxes_and_cylinders(scene: Scene, index: int, reach: float):
+def boxes_and_cylinders(scene: Scene, index: int, reach: float):
     """Occluders near the ego at frame `index`, in the ego frame: vehicles within `reach` metres
     as boxes (x, y, yaw, length, width, height, rgb), poles and trees within 0.75 * reach as
     cylinders (x, y, r, height, rgb); farther ones would cover a pixel or two."""
@@ -275,7 +275,7 @@ def _draw_occluders(img: np.ndarray, scene: Scene, rig: Rig, index: int, cfg: To
     Each is ray-intersected only inside the pixel rectangle it projects to; a z-buffer keeps the
     nearest hit, so occluders hide the map behind them.
     """
-    boxes, cyls = _boxes_and_cylinders(scene, index, min(rig.render_range, 40.0))
+    boxes, cyls = boxes_and_cylinders(scene, index, min(rig.render_range, 40.0))
     if not boxes and not cyls:
         return
     yaw = scene.poses[index, 2]
@@ -343,10 +343,10 @@ def render(scene: Scene, rig: Rig, index: int, cfg: ToyConfig) -> np.ndarray:
     """The camera images (N, 3, H, W) float32 in [0, 1] of frame `index` of a scene."""
     if scene.texture is None:
         scene.texture = _scene_shading(scene, rig, cfg)
-    sh, chunk = scene.texture, index // _CHUNK
+    sh, chunk = scene.texture, index // CHUNK
     if chunk not in sh["chunks"]:  # a clip needs only the ground around its own frames
-        poses = scene.poses[chunk * _CHUNK:(chunk + 1) * _CHUNK]
-        sh["chunks"][chunk] = _ground_texture(scene, cfg, rig.reach, poses)
+        poses = scene.poses[chunk * CHUNK:(chunk + 1) * CHUNK]
+        sh["chunks"][chunk] = ground_texture(scene, cfg, rig.reach, poses)
     x, y, yaw = scene.poses[index]
     c, s = math.cos(yaw), math.sin(yaw)
     gx, gy = c * rig.g_x - s * rig.g_y + x, s * rig.g_x + c * rig.g_y + y  # ground hits, global

@@ -106,35 +106,45 @@ class RunConfig:
         return {"preset": self.preset, **{k: asdict(v) for k, v in self.sections().items()}}
 
 
+SECTIONS = {"model": ModelConfig, "data": DataConfig, "toy": ToyConfig, "train": TrainConfig}
+
+
+def parse_sets(sets: list[str]) -> dict[str, dict]:
+    """`--set SECTION.FIELD=VALUE` items -> {section: {field: value}}, each value parsed to its
+    field's type (SECTION may be left out when FIELD is unique); a bad item raises naming it."""
+    values = {section: {} for section in SECTIONS}
+    for item in sets:
+        key, eq, text = item.partition("=")
+        section, _, name = key.strip().rpartition(".")
+        owners = [s for s, c in SECTIONS.items() if name in {f.name for f in fields(c)}]
+        if not eq or not name:
+            raise ValueError(f"--set {item!r}: expected SECTION.FIELD=VALUE, e.g. train.lr=1e-3")
+        if section and section not in SECTIONS:
+            raise ValueError(f"--set {item!r}: unknown section {section!r}; sections: {sorted(SECTIONS)}")
+        if not section:
+            if len(owners) != 1:
+                raise ValueError(f"--set {item!r}: field {name!r} is in {owners or 'no section'}; "
+                                 f"write SECTION.{name}=... with SECTION one of {sorted(SECTIONS)}")
+            section = owners[0]
+        if section not in owners:
+            raise ValueError(f"--set {item!r}: {SECTIONS[section].__name__} has no field {name!r}; fields: "
+                             f"{sorted(f.name for f in fields(SECTIONS[section]))}")
+        field = next(f for f in fields(SECTIONS[section]) if f.name == name)
+        values[section][name] = _parse_value(item, text, field, SECTIONS[section])
+    return values
+
+
 def make_config(preset: str, sets: list[str] = (), toy_preset: str = "default", **data_fields) -> RunConfig:
     """The named preset of every section (`toy_preset` for the toy section), then `data_fields`
-    (the --data/--dataroot/... flags), then the `--set SECTION.FIELD=VALUE` overrides (SECTION may
-    be left out when FIELD is unique)."""
+    (the --data/--dataroot/... flags), then the `--set SECTION.FIELD=VALUE` overrides (parse_sets)."""
     if preset not in TRAIN_PRESETS:
         raise ValueError(f"unknown preset {preset!r}; presets: {sorted(TRAIN_PRESETS)}")
     if toy_preset not in TOY_PRESETS:
         raise ValueError(f"unknown toy preset {toy_preset!r}; toy presets: {sorted(TOY_PRESETS)}")
-    classes = {"model": ModelConfig, "data": DataConfig, "toy": ToyConfig, "train": TrainConfig}
-    values = {"model": {}, "data": {**DATA_PRESETS[preset], **data_fields},
-              "toy": dict(TOY_PRESETS[toy_preset]), "train": dict(TRAIN_PRESETS[preset])}
-    for item in sets:
-        key, eq, text = item.partition("=")
-        section, _, name = key.strip().rpartition(".")
-        owners = [s for s, c in classes.items() if name in {f.name for f in fields(c)}]
-        if not eq or not name:
-            raise ValueError(f"--set {item!r}: expected SECTION.FIELD=VALUE, e.g. train.lr=1e-3")
-        if section and section not in classes:
-            raise ValueError(f"--set {item!r}: unknown section {section!r}; sections: {sorted(classes)}")
-        if not section:
-            if len(owners) != 1:
-                raise ValueError(f"--set {item!r}: field {name!r} is in {owners or 'no section'}; "
-                                 f"write SECTION.{name}=... with SECTION one of {sorted(classes)}")
-            section = owners[0]
-        if section not in owners:
-            raise ValueError(f"--set {item!r}: {classes[section].__name__} has no field {name!r}; fields: "
-                             f"{sorted(f.name for f in fields(classes[section]))}")
-        field = next(f for f in fields(classes[section]) if f.name == name)
-        values[section][name] = _parse_value(item, text, field, classes[section])
+    sets = parse_sets(sets)
+    values = {"model": sets["model"], "data": {**DATA_PRESETS[preset], **data_fields, **sets["data"]},
+              "toy": {**TOY_PRESETS[toy_preset], **sets["toy"]},
+              "train": {**TRAIN_PRESETS[preset], **sets["train"]}}
     model, data = get_config(preset, **values["model"]), DataConfig(**values["data"])
     toy = ToyConfig(**values["toy"])
     if data.source == "toy" and len(toy.cameras) != model.num_cams:

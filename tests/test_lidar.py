@@ -204,3 +204,23 @@ def test_a_fusion_model_trains_on_toy_sweeps_and_its_checkpoint_evaluates(tmp_pa
     assert sweep.dtype == torch.float32 and sweep.shape[1] == 4 and len(sweep) > 1000
     ckpt = tmp_path / "ckpt.pt"
     check_metrics(ev.evaluate_checkpoint(ckpt, tmp_path / "eval", figures=0), ckpt)
+
+
+@pytest.mark.parametrize("modality", ["camera", "lidar", "fusion"])
+def test_model_summary_components_cover_every_parameter_once(modality):
+    from experts import param_counts
+    from tools.model_summary import component_params
+    model = MapExpert(get_config("toy", modality=modality))
+    rows = component_params(model)
+    assert sum(r[1] for r in rows) == param_counts(model)[0] == sum(p.numel() for p in model.parameters())
+    assert ("LiDAR pillars" in [r[0] for r in rows]) == (modality != "camera")
+
+
+def test_model_summary_takes_model_sets_on_a_paper_preset_without_a_dataroot(capsys):
+    from tools import model_summary
+    model_summary.main(["--preset", "av2", "--set", "model.modality=lidar",
+                        "--set", "model.decoder_layers=1"])
+    out = capsys.readouterr().out
+    assert "LiDAR: pillars of 0.30 m, 64 channels" in out and "decoder layer 1" not in out
+    with pytest.raises(SystemExit):
+        model_summary.main(["--preset", "toy", "--set", "train.lr=1"])

@@ -14,9 +14,9 @@ import time
 import torch
 from torch import Tensor
 
-from config import make_config
+from config import parse_sets
 from experts import param_counts
-from mapexpert import PRESETS, MapExpert, ModelConfig
+from mapexpert import PRESETS, MapExpert, ModelConfig, get_config
 
 
 def component_params(model: MapExpert) -> list[tuple[str, int, int]]:
@@ -152,7 +152,11 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    cfg = make_config(args.preset, args.sets).model
+    sets = parse_sets(args.sets)
+    other = sorted(k for k, v in sets.items() if v and k != "model")
+    if other:
+        p.error(f"--set: only model fields shape the model; got sections {other}")
+    cfg = get_config(args.preset, **sets["model"])
     summary(cfg)
     if args.bench:
         bench(cfg, args.frames, args.warmup)

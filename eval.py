@@ -328,7 +328,7 @@ def evaluate(model, source, model_cfg, thresholds=None, max_frames: int | None =
             out, state = model(frame.images[None].to(device),
                                ego2img(frame.intrinsics, frame.cam2ego)[None].float().to(device),
                                frame.ego2global[None].double().to(device), scenes[-1:], state, truth,
-                               lidar=None if sweep is None else (sweep[0].to(device), sweep[1].to(device)))
+                               lidar=None if sweep is None else tuple(x.to(device) for x in sweep))
             preds.append(out.predictions(roi))
             if keep is not None:
                 keep.append((frame.scene, frame.ego2global.numpy(), preds[-1], gts[-1]))

@@ -61,8 +61,7 @@ class ModelConfig:
     backbone_width: int = 64                         # channels of the stem / first stage (ResNet: 64)
     backbone_stages: int = 4                         # ResNet stages built (4: strides 4..32)
     fpn_levels: int = 3                              # last stages into the FPN (MapTracker: strides 8-32)
-    # which sensors make F_t (Table 7): camera (the paper's model) | lidar | fusion (pillars.py)
-    modality: str = "camera"
+    modality: str = "camera"                         # F_t from: camera (the paper) | lidar | fusion (Table 7)
     bev_source: str = "cameras"                      # cameras | oracle: F_t from the ground-truth raster
                                                      # (a diagnostic: the decoder on perfect perception)
     # BEV encoder (BEVFormer); the FPN also has bev_dim channels
@@ -73,7 +72,7 @@ class ModelConfig:
     pillar_points: int = 4                           # D anchors per pillar (BEVFormer 4)
     points_per_anchor: int = 2                       # sampling points per anchor and level (BEVFormer 8 / 4)
     encoder_ffn_dim: int = 512                       # encoder FFN hidden width (BEVFormer 2C)
-    # LiDAR branch (pillars.py; modality lidar or fusion)
+    # LiDAR branch (lidar.py; modality lidar or fusion)
     lidar_dim: int = 64                              # pillar feature channels (PointPillars 64)
     lidar_scale: int = 2                             # pillars per BEV cell along each axis (0.3 m at 0.6 m)
     lidar_z: tuple[float, float] = (-3.0, 5.0)       # metres, points kept (StreamMapNet's pc_range z)

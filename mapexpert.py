@@ -256,10 +256,13 @@ class MapExpert(nn.Module):
             bev = lidar_bev if self.fuser is None else self.fuser(bev, lidar_bev)
         bev, memory = self.fusion(bev, ego2global, memory)               # C_t
         seg = self.seg_head(bev)
+        pv = None                       # camera-view segmentation: part of the BEV path (pv_seg.py)
+        if self.training and self.pv_head is not None:
+            pv = self.pv_head(feats[0], B)                               # the FPN's finest level
         if not vector:                  # MapTracker's BEV pretraining: no vector path at all
             none = torch.zeros(B, 0, dtype=torch.long, device=dev)
             out = FrameOutput(layers=[], slice=None, query_mask=none.bool(), prev_index=none, track_ids=none,
-                              seg=seg, router=[], bev=bev)
+                              seg=seg, router=[], bev=bev, pv_seg=pv)
             return out, State(list(scenes), ego2global, bev.detach(), memory, None, next_id)
         if track_in is not None and self.training:     # MapTracker's training noise on the track pose
             prev2curr = noisy_pose(prev2curr, self.cfg.track_noise_yaw, self.cfg.track_noise_xy)
@@ -278,11 +281,9 @@ class MapExpert(nn.Module):
             last = layers[-1]
             slice_out = (self.slice_head(hidden, last["points"].detach(), value, q.mask)
                          if self.slice_head is not None else None)
-            masks = pv = None            # the auxiliary heads of training (mask_head.py, pv_seg.py)
+            masks = None                 # the auxiliary head of training (mask_head.py)
             if self.training and self.mask_head is not None:
                 masks = self.mask_head([d["embed"] for d in layers], bev32)
-        if self.training and self.pv_head is not None:
-            pv = self.pv_head(feats[0], B)                               # the FPN's finest level
 
         track_out, track_ids, next_id = self._propagate(last, hidden, q, next_id)
         out = FrameOutput(layers=layers, slice=slice_out, query_mask=q.mask, prev_index=q.prev_index,

@@ -172,14 +172,19 @@ def test_the_loss_and_its_part_in_frame_loss_are_bce_plus_dice_by_hand(clip):
 
 def test_the_switch_adds_a_head_on_the_finest_fpn_level_and_changes_nothing_else(clip):
     """With pv_seg the model has the same parameters and predictions (with_and_without); in training
-    it adds per-class logits of every camera on the FPN's finest level, which train the backbone;
-    at evaluation it computes none."""
+    it adds per-class logits of every camera on the FPN's finest level, which train the backbone,
+    also in MapTracker's BEV pretraining (no vector path; the head is part of the BEV path); at
+    evaluation it computes none."""
     on, out_on, added = with_and_without("pv_seg", clip, image_size=IMAGE)
     assert added == ["pv_head.out.bias", "pv_head.out.weight"]
     stride = on.backbone.strides[0]                                                 # the finest level: 8
     assert tuple(out_on.pv_seg.shape) == (2, 6, 3, IMAGE[0] // stride, IMAGE[1] // stride)
-    out_on.pv_seg.mean().backward()
+    bev_only = on(clip.images[:, 0], clip.ego2img[:, 0], clip.ego2global[:, 0], clip.scenes, vector=False)[0]
+    assert bev_only.layers == [] and torch.equal(bev_only.pv_seg, out_on.pv_seg)
+    assert any(m is on.pv_head for m in on.paths()["bev"])
+    bev_only.pv_seg.mean().backward()
     assert next(on.backbone.parameters()).grad.abs().sum() > 0                     # the ResNet's stem
+    assert on.pv_head.out.weight.grad.abs().sum() > 0
     on.eval()
     with torch.no_grad():
         assert on(clip.images[:, 0], clip.ego2img[:, 0], clip.ego2global[:, 0], clip.scenes)[0].pv_seg is None

@@ -7,6 +7,7 @@ from its initialisation here (He et al. 2016 for the ResNet, Lin et al. 2017 for
 """
 from __future__ import annotations
 
+import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
@@ -139,7 +140,11 @@ class ImageBackbone(nn.Module):
         self.first = num_stages - fpn_levels
         self.fpn = FPN(self.resnet.out_channels[self.first:], fpn_dim)
         self.strides = self.resnet.strides[self.first:]
+        # channels last (NHWC in memory), weights and activations: oneDNN's convolutions run faster in
+        # it on the CPU (docs/benchmarks.md, "The training step"); the shapes and values are the same
+        self.to(memory_format=torch.channels_last)
 
     def forward(self, images: Tensor) -> list[Tensor]:
-        """images: (B, 3, H, W) -> fpn_levels maps (B, fpn_dim, H / s, W / s), finest first."""
-        return self.fpn(self.resnet(images)[self.first:])
+        """images: (B, 3, H, W) -> fpn_levels maps (B, fpn_dim, H / s, W / s), finest first, in the
+        channels-last memory format."""
+        return self.fpn(self.resnet(images.contiguous(memory_format=torch.channels_last))[self.first:])

@@ -42,17 +42,21 @@ def deformable_sample(values: list[Tensor], locations: Tensor, weights: Tensor) 
     values: L maps (B, M, d, H_l, W_l) (M heads of d channels); locations (B, Q, M, L, P, 2),
     (x, y) in [0, 1] over each map; weights (B, Q, M, L, P). Outside the map the value is zero.
     Returns (B, Q, M * d).
+
+    The samples are laid out (B*M, d, P, Q), the points before the queries, so that grid_sample
+    runs along the long query axis and the weighted sum over the points reduces an outer
+    dimension: on the CPU both are faster than with the P points last (docs/benchmarks.md,
+    "The training step").
     """
     B, Q, M, L, P, _ = locations.shape
     d = values[0].shape[2]
-    grid = 2 * locations - 1                                         # grid_sample's [-1, 1]
-    out = locations.new_zeros(B * M, d, Q)
+    grid = (2 * locations - 1).permute(0, 2, 3, 4, 1, 5)             # (B, M, L, P, Q, 2) in [-1, 1]
+    w = weights.permute(0, 2, 3, 4, 1)                               # (B, M, L, P, Q)
+    out = 0
     for lvl, v in enumerate(values):                                 # a few levels: a short loop
-        g = grid[:, :, :, lvl].transpose(1, 2).reshape(B * M, Q, P, 2)
-        s = F.grid_sample(v.flatten(0, 1), g, mode="bilinear", padding_mode="zeros",
-                          align_corners=False)                       # (B*M, d, Q, P)
-        w = weights[:, :, :, lvl].transpose(1, 2).reshape(B * M, 1, Q, P)
-        out = out + (s * w).sum(-1)
+        s = F.grid_sample(v.flatten(0, 1), grid[:, :, lvl].reshape(B * M, P, Q, 2), mode="bilinear",
+                          padding_mode="zeros", align_corners=False)  # (B*M, d, P, Q)
+        out = out + (s * w[:, :, lvl].reshape(B * M, 1, P, Q)).sum(2)  # (B*M, d, Q)
     return out.view(B, M, d, Q).permute(0, 3, 1, 2).reshape(B, Q, M * d)
 
 
@@ -107,13 +111,16 @@ class DeformableAttention(nn.Module):
         if len(maps) != L or refs.shape != (B, Q, R, 2):
             raise ValueError(f"DeformableAttention: expected {L} maps and refs {(B, Q, R, 2)}, "
                              f"got {len(maps)} maps and refs {tuple(refs.shape)}")
+        # offsets in pixels of each level -> [0, 1]: a factor 1 / (W_l, H_l) per output column (a
+        # broadcast over small inner dimensions is many times slower on the CPU)
         size = torch.tensor([[m.shape[-1], m.shape[-2]] for m in maps], dtype=query.dtype,
                             device=query.device)                                   # (L, 2) = (W_l, H_l)
-        offsets = self.sampling_offsets(query).view(B, Q, M, L, R, P, 2) / size[:, None, None, :]
-        loc = refs[:, :, None, None, :, None, :] + offsets                          # (B, Q, M, L, R, P, 2)
+        scale = (1 / size)[None, :, None, None].expand(M, L, R, P, 2).reshape(-1)   # (M*L*R*P*2,)
+        offsets = (self.sampling_offsets(query) * scale).view(B, Q, M * L, R, P * 2)
+        loc = offsets + refs.repeat(1, 1, 1, P)[:, :, None]                         # (B, Q, M*L, R, P*2)
         w = self.attention_weights(query).view(B, Q, M, L * R * P).softmax(-1)
         values = [self.value_proj(m).view(B, M, C // M, *m.shape[-2:]) for m in maps]
-        out = deformable_sample(values, loc.flatten(4, 5), w.view(B, Q, M, L, R * P))
+        out = deformable_sample(values, loc.view(B, Q, M, L, R * P, 2), w.view(B, Q, M, L, R * P))
         return self.output_proj(out)
 
 

@@ -116,21 +116,22 @@ def polyline_distance(pred: Tensor, perms: Tensor, valid: Tensor, beta: float) -
 
 def focal_cost(logits: Tensor, labels: Tensor, alpha: float, gamma: float) -> Tensor:
     """MapTracker's FocalLossCost: the focal loss of "query q is of class c_e" minus that of
-    "q is not of class c_e". logits: (Q, C); labels: (E,) long. Returns (Q, E)."""
+    "q is not of class c_e". logits: (..., Q, C); labels: (E,) long. Returns (..., Q, E)."""
     p = logits.sigmoid()
     pos = F.softplus(-logits) * alpha * (1 - p) ** gamma         # -log(p) alpha (1-p)^gamma
     neg = F.softplus(logits) * (1 - alpha) * p ** gamma          # -log(1-p) (1-alpha) p^gamma
-    return (pos - neg)[:, labels]
+    return (pos - neg)[..., labels]
 
 
 def match_costs(logits: Tensor, points: Tensor, labels: Tensor, perms: Tensor, valid: Tensor,
                 cfg: LossConfig) -> Tensor:
-    """The Hungarian cost table (Q, E) = cost_cls * focal + cost_reg * smooth-L1 (best ordering).
+    """The Hungarian cost table (..., Q, E) = cost_cls * focal + cost_reg * smooth-L1 (best ordering).
 
-    logits: (Q, C); points: (Q, P, 2) normalised; labels: (E,); perms, valid: from permuted_targets.
+    logits: (..., Q, C); points: (..., Q, P, 2) normalised; labels: (E,); perms, valid: from
+    permuted_targets. Leading dimensions (several prediction sets) are batched.
     """
     cls = focal_cost(logits, labels, cfg.focal_alpha, cfg.focal_gamma)
-    reg = polyline_distance(points[:, None], perms[None], valid[None], cfg.reg_beta)
+    reg = polyline_distance(points[..., None, :, :], perms, valid, cfg.reg_beta)
     return cfg.cost_cls * cls + cfg.cost_reg * reg
 
 
@@ -249,6 +250,46 @@ def pair_loss(logits: Tensor, points: Tensor, query_mask: Tensor, b: Tensor, q: 
     return cls, reg
 
 
+def match(sets: list[dict], query_mask: Tensor, follow: Tensor, tg: FrameTargets,
+          cfg: LossConfig) -> list[tuple[Tensor, Tensor, Tensor]]:
+    """The track-aware Hungarian matching of each prediction set of a frame (every decoder layer, the
+    slice branch): {"logits": (B, Q, C), "points": (B, Q, P, 2)} each; query_mask, follow (B, Q).
+
+    All sets share the frame's queries and ground truth, so each sample's cost tables of every set
+    are built in one batched computation (S, Q_b, E_b), and all of the frame's tables reach the CPU
+    in one transfer for scipy. Padding is never matched. Returns per set (b, q, e), (M,) long each:
+    query q of sample b matched to its element e."""
+    with torch.no_grad():
+        logits = torch.stack([p["logits"] for p in sets]).float()                  # (S, B, Q, C)
+        points = torch.stack([p["points"] for p in sets]).float()                  # (S, B, Q, P, 2)
+        rows = [query_mask[b].nonzero().squeeze(1) for b in range(len(query_mask))]   # (Q_b,) real queries
+        cols = [tg.mask[b].nonzero().squeeze(1) for b in range(len(query_mask))]      # (E_b,) real elements
+        costs = [match_costs(logits[:, b, qr], points[:, b, qr], tg.labels[b, er], tg.perms[b, er],
+                             tg.valid[b, er], cfg) for b, (qr, er) in enumerate(zip(rows, cols, strict=True))]
+        flat = torch.cat([c.flatten() for c in costs]).cpu().numpy()            # one transfer to the CPU
+        follow_np, ids_np = follow.cpu().numpy(), tg.ids.cpu().numpy()
+        rows_np, cols_np = [r.cpu().numpy() for r in rows], [c.cpu().numpy() for c in cols]
+        found, start = [[] for _ in sets], 0
+        for b, (qr, er) in enumerate(zip(rows_np, cols_np, strict=True)):
+            tables = flat[start:start + len(sets) * len(qr) * len(er)].reshape(len(sets), len(qr), len(er))
+            start += tables.size
+            for k, table in enumerate(tables):
+                q, e = hungarian(table, follow_np[b, qr], ids_np[b, er])
+                found[k].append((np.full(len(q), b), qr[q], er[e]))
+    dev = query_mask.device
+    return [tuple(torch.from_numpy(np.concatenate(x)).long().to(dev) for x in zip(*per_b, strict=True))
+            for per_b in found]
+
+
+def assigned_ids(matched: tuple[Tensor, Tensor, Tensor], follow: Tensor, tg: FrameTargets) -> Tensor:
+    """(B, Q) long: the instance id each query was matched to, -1 for background (the next frame's
+    track queries follow it)."""
+    b, q, e = matched
+    assigned = torch.full_like(follow, -1)
+    assigned[b, q] = tg.ids[b, e]
+    return assigned
+
+
 def detection_loss(pred: dict, query_mask: Tensor, follow: Tensor, tg: FrameTargets, num_pos: float,
                    cfg: LossConfig) -> tuple[Tensor, Tensor, Tensor, tuple[Tensor, Tensor, Tensor]]:
     """L_cls and L_reg of one decoder layer (or the slice branch), after matching.
@@ -258,22 +299,9 @@ def detection_loss(pred: dict, query_mask: Tensor, follow: Tensor, tg: FrameTarg
     long: the instance id each query was matched to, -1 for background, and the matching (b, q, e),
     (M,) long each: query q of sample b matched to its element e).
     """
-    logits, points = pred["logits"], pred["points"]
-    assigned = torch.full_like(follow, -1)
-    q_all, e_all, b_all = [], [], []
-    with torch.no_grad():
-        for b in range(logits.shape[0]):                              # padding is never matched
-            qr, er = query_mask[b].nonzero().squeeze(1), tg.mask[b].nonzero().squeeze(1)   # (Q_b,), (E_b,)
-            cost = match_costs(logits[b, qr].float(), points[b, qr].float(), tg.labels[b, er],
-                               tg.perms[b, er], tg.valid[b, er], cfg)
-            q, e = hungarian(cost.cpu().numpy(), follow[b, qr].cpu().numpy(), tg.ids[b, er].cpu().numpy())
-            q, e = qr[torch.from_numpy(q).to(qr.device)], er[torch.from_numpy(e).to(er.device)]
-            q_all.append(q)
-            e_all.append(e)
-            b_all.append(torch.full_like(q, b))
-    q, e, b = torch.cat(q_all), torch.cat(e_all), torch.cat(b_all)
-    assigned[b, q] = tg.ids[b, e]
-    return (*pair_loss(logits, points, query_mask, b, q, e, tg, num_pos, cfg), assigned, (b, q, e))
+    matched = match([pred], query_mask, follow, tg, cfg)[0]
+    cls, reg = pair_loss(pred["logits"], pred["points"], query_mask, *matched, tg, num_pos, cfg)
+    return cls, reg, assigned_ids(matched, follow, tg), matched
 
 
 def dn_loss(dn_layers: list[dict], tg: FrameTargets, num_pos: float,
@@ -312,14 +340,15 @@ def frame_loss(out, tg: FrameTargets, follow: Tensor, num_pos: Tensor, cfg: Loss
                          f"is {tuple(tg.seg.shape)}; ModelConfig.seg_shape must match the data's seg_shape")
     cls = reg = out.seg.new_zeros(())
     assigned = None                                              # no vector path: nothing matched
-    pairs = []                                                   # each layer's matching (mask_loss)
-    for layer in out.layers:                                     # deep supervision, equal weights
-        c, r, assigned, matched = detection_loss(layer, out.query_mask, follow, tg, num_pos, cfg)
-        cls, reg = cls + c, reg + r
-        pairs.append(matched)
-    if out.slice is not None:
-        c, r, _, _ = detection_loss(out.slice, out.query_mask, follow, tg, num_pos, cfg)
-        cls, reg = cls + cfg.slice_weight * c, reg + cfg.slice_weight * r
+    sets = out.layers + ([out.slice] if out.slice is not None else [])
+    pairs = match(sets, out.query_mask, follow, tg, cfg) if sets else []     # each set's matching
+    for k, (pred, matched) in enumerate(zip(sets, pairs, strict=True)):   # deep supervision, equal weights
+        c, r = pair_loss(pred["logits"], pred["points"], out.query_mask, *matched, tg, num_pos, cfg)
+        w = cfg.slice_weight if k == len(out.layers) else 1.0   # the slice branch's factor
+        cls, reg = cls + w * c, reg + w * r
+    if out.layers:
+        assigned = assigned_ids(pairs[len(out.layers) - 1], follow, tg)     # the last layer's
+        pairs = pairs[:len(out.layers)]                          # mask_loss reads the layers' matchings
     if out.dn is not None:                                       # denoising training (denoising.py)
         c, r = dn_loss(out.dn, tg, num_pos, cfg)
         cls, reg = cls + c, reg + r

@@ -85,3 +85,26 @@ def test_image_backbone_gives_fpn_maps_at_strides_8_16_32():
         ImageBackbone(depth=10, width=8, num_stages=2, fpn_levels=3, fpn_dim=16)
     with pytest.raises(ValueError, match="backbone_depth"):
         ResNet(20)
+
+
+def test_the_channels_last_backbone_computes_what_the_standard_layout_does():
+    """The backbone keeps its weights and activations channels last (a speed choice): its maps and
+    every gradient equal those of the same weights in the standard layout, float64."""
+    torch.manual_seed(0)
+    bb = ImageBackbone(depth=50, width=8, num_stages=4, fpn_levels=3, fpn_dim=16).double()
+    assert all(p.is_contiguous(memory_format=torch.channels_last) for p in bb.parameters() if p.dim() == 4)
+    ref = ImageBackbone(depth=50, width=8, num_stages=4, fpn_levels=3, fpn_dim=16).double()
+    ref.load_state_dict(bb.state_dict())
+    ref.to(memory_format=torch.contiguous_format)
+    ref.forward = lambda x: ref.fpn(ref.resnet(x)[ref.first:])       # no conversion: the standard layout
+    images = torch.rand(2, 3, 64, 96, dtype=torch.float64)
+    outs = [net(images) for net in (bb, ref)]
+    assert all(m.is_contiguous(memory_format=torch.channels_last) for m in outs[0])
+    assert all(m.is_contiguous() for m in outs[1])
+    for got, want in zip(*outs, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    weights = [torch.randn_like(m) for m in outs[1]]
+    for maps in outs:
+        sum((m * w).sum() for m, w in zip(maps, weights, strict=True)).backward()
+    for (name, p), q in zip(bb.named_parameters(), ref.parameters(), strict=True):
+        torch.testing.assert_close(p.grad, q.grad, rtol=1e-10, atol=1e-12, msg=name)

@@ -109,6 +109,19 @@ def test_deformable_sampling_equals_explicit_bilinear_interpolation():
     torch.testing.assert_close(got, ref.reshape(B, Q, M * d), rtol=1e-12, atol=1e-12)
 
 
+def test_deformable_sampling_gradients_equal_finite_differences():
+    """The backward of the sampling (values, locations, weights) against central differences,
+    float64, at locations inside and outside the maps (torch.autograd.gradcheck)."""
+    g = torch.Generator().manual_seed(1)
+    B, Q, M, d, P = 1, 3, 2, 2, 2
+    values = [torch.randn(B, M, d, h, w, generator=g, dtype=torch.float64, requires_grad=True)
+              for h, w in ((4, 5), (2, 3))]
+    loc = (torch.rand(B, Q, M, 2, P, 2, generator=g, dtype=torch.float64) * 1.4 - 0.2).requires_grad_()
+    wts = torch.rand(B, Q, M, 2, P, generator=g, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda v0, v1, x, w: deformable_sample([v0, v1], x, w),
+                                    (*values, loc, wts), eps=1e-6, atol=1e-7)
+
+
 def test_deformable_attention_module_offsets_heads_and_weights_by_hand():
     """The module end to end against a loop: offsets in pixels of each level around each
     reference, softmax per head over levels x references x points, heads as channel groups."""

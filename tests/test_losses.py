@@ -125,6 +125,43 @@ def test_track_query_takes_the_cheaper_piece_of_its_element():
     assert dict(zip(q, e, strict=True)) == {0: 2, 1: 0, 2: 1}
 
 
+def test_matching_every_set_at_once_equals_matching_each_set_and_sample_alone():
+    """losses.match (one batched cost table per sample, one transfer) against the per-sample loop it
+    replaced: match_costs then hungarian for each prediction set and sample, on a batch with padded
+    queries, padded elements and track queries."""
+    cfg = LossConfig()
+    rng = np.random.default_rng(11)
+    B, Q, E = 2, 6, 4
+    gts = np.stack([[random_element(rng, c) for c in (False, True, False, True)] for _ in range(B)])
+    perms, valid = losses.permuted_targets(torch.tensor(gts).reshape(B * E, 20, 2),
+                                           torch.tensor([False, True, False, True] * B))
+    tg = losses.FrameTargets(torch.tensor(rng.integers(0, 3, (B, E))), perms.view(B, E, 38, 20, 2),
+                             valid.view(B, E, -1), torch.tensor([[7, 8, 9, 7], [3, 4, 5, 6]]),
+                             torch.tensor([[True, True, True, True], [True, False, True, True]]),
+                             torch.zeros(B, 3, 4, 4))
+    query_mask = torch.tensor([[True] * 6, [True, True, False, True, True, True]])
+    follow = torch.tensor([[7, FRESH, FRESH, BACKGROUND, FRESH, FRESH],
+                           [5, 4, BACKGROUND, FRESH, FRESH, FRESH]])
+    sets = [{"logits": torch.tensor(rng.normal(0, 1, (B, Q, 3))),
+             "points": torch.tensor(rng.uniform(0, 1, (B, Q, 20, 2)))} for _ in range(3)]
+    got = losses.match(sets, query_mask, follow, tg, cfg)
+    for pred, (b, q, e) in zip(sets, got, strict=True):
+        want = []
+        for i in range(B):
+            qr, er = query_mask[i].nonzero().squeeze(1), tg.mask[i].nonzero().squeeze(1)
+            cost = losses.match_costs(pred["logits"][i, qr], pred["points"][i, qr], tg.labels[i, er],
+                                      tg.perms[i, er], tg.valid[i, er], cfg)
+            qi, ei = losses.hungarian(cost.numpy(), follow[i, qr].numpy(), tg.ids[i, er].numpy())
+            want += [(i, int(qr[a]), int(er[c])) for a, c in zip(qi, ei, strict=True)]
+        assert sorted(zip(b.tolist(), q.tolist(), e.tolist(), strict=True)) == sorted(want)
+    one = (tg.labels[0], tg.perms[0], tg.valid[0], cfg)
+    batched = losses.match_costs(torch.stack([p["logits"][0] for p in sets]),
+                                 torch.stack([p["points"][0] for p in sets]), *one)    # (S, Q, E)
+    for k, pred in enumerate(sets):
+        torch.testing.assert_close(batched[k], losses.match_costs(pred["logits"][0], pred["points"][0], *one),
+                                   rtol=0, atol=0)
+
+
 def test_follow_ids_from_previous_assignment():
     prev_assigned = torch.tensor([[7, -1, 3]])              # previous frame: q0 -> id 7, q1 bg, q2 -> id 3
     prev_index = torch.tensor([[2, 1, 0, -1, -1]])          # two tracks of matched sources, one of bg

@@ -13,7 +13,7 @@ import train
 from training import checkpoint, schedule
 from training.run import build_run, plan_stages
 from training.schedule import WarmupCosine
-from training.stages import start_stage, upcycle
+from training.stages import adamw, param_groups, start_stage, upcycle
 
 torch.set_num_threads(1)
 STAGED = [*TINY, "train.stages=maptracker"]
@@ -241,3 +241,28 @@ def test_upcycling_carries_each_copy_its_dense_parameters_adam_state(tmp_path):
         assert all(torch.equal(run.optimizer.state[e.w2.weight][k], v) for k, v in before.items())
     assert layer.router.weight not in run.optimizer.state
     assert [g["lr"] for g in run.optimizer.param_groups] == lr and run.scheduler.last_epoch == 2
+
+
+def test_the_fused_adamw_makes_the_updates_of_the_loop_over_parameters(tmp_path):
+    """training.stages.adamw (one fused kernel) against torch's AdamW looping over the parameters
+    (foreach=False, the reference implementation): the same parameters after three steps of the same
+    gradients, with the stage's lr groups and weight decay. Each gradient has its parameter's memory
+    layout (channels last in the backbone), as autograd writes it."""
+    cfg = config.make_config("toy", [*STAGED, "train.total_steps=6"])
+    run = build_run(cfg, None, tmp_path / "ckpt.pt", 0, 1, torch.device("cpu"), 6)
+    stage = cfg.stages[2]
+    loop = build_run(cfg, None, tmp_path / "ckpt.pt", 0, 1, torch.device("cpu"), 6).model
+    fused, plain = adamw(run.model, stage, cfg.train), torch.optim.AdamW(
+        param_groups(loop, stage, cfg.train.lr), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
+        foreach=False)
+    assert fused.defaults["fused"]
+    assert [g["lr"] for g in fused.param_groups] == [g["lr"] for g in plain.param_groups]
+    torch.manual_seed(0)
+    for _ in range(3):
+        for p, q in zip(run.model.parameters(), loop.parameters(), strict=True):
+            p.grad = torch.randn_like(p)                               # the parameter's memory layout
+            q.grad = p.grad.clone()
+        fused.step()
+        plain.step()
+    for (name, p), q in zip(run.model.named_parameters(), loop.parameters(), strict=True):
+        torch.testing.assert_close(p, q, rtol=1e-6, atol=1e-7, msg=name)

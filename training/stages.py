@@ -27,6 +27,15 @@ def param_groups(model: MapExpert, stage: Stage, lr: float) -> list[dict]:
     return [{"params": ps, "lr": lr * mult, "lr_mult": mult} for mult, ps in groups.items()]
 
 
+def adamw(model: MapExpert, stage: Stage, tc) -> torch.optim.AdamW:
+    """The stage's AdamW over its trainable parameters (train section tc: lr, weight decay). The fused
+    kernel updates every parameter in one call: the same update as the loop over parameters, a few
+    times faster on the toy model's 200 small tensors (docs/benchmarks.md, "The training step"). It
+    reads each gradient in its parameter's memory layout, as autograd writes it."""
+    return torch.optim.AdamW(param_groups(model, stage, tc.lr), lr=tc.lr, weight_decay=tc.weight_decay,
+                             fused=True)
+
+
 def start_stage(run: Run, k: int, ck: dict | None = None) -> None:
     """Stage k: what trains (the rest frozen), a fresh AdamW with the stage's lr groups and schedule
     (the checkpoint's states when resuming inside the stage), and its own stream of clips. The
@@ -34,8 +43,7 @@ def start_stage(run: Run, k: int, ck: dict | None = None) -> None:
     tc, stage = run.cfg.train, run.cfg.stages[k]
     run.stage = k
     run.model.freeze(stage.frozen)
-    run.optimizer = torch.optim.AdamW(param_groups(run.model, stage, tc.lr), lr=tc.lr,
-                                      weight_decay=tc.weight_decay)
+    run.optimizer = adamw(run.model, stage, tc)
     run.schedule = WarmupCosine(tc.warmup_steps if stage.warmup_steps < 0 else stage.warmup_steps,
                                 run.plan[k], tc.warmup_ratio,
                                 tc.min_lr_ratio if stage.min_lr_ratio < 0 else stage.min_lr_ratio)

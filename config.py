@@ -48,6 +48,8 @@ class TrainConfig:
     seed: int = 0                  # seeds parameters, data order and every random draw
     amp: str = "none"              # mixed precision of the forward: none | bf16 | fp16 (torch.autocast; fp16
                                    # with a GradScaler); the losses and the matching stay float32
+    compile: str = "off"           # torch.compile of the image backbone: off | on (training/compiled.py;
+                                   # it does not pay on the toy model on a CPU, docs/benchmarks.md)
     stages: str = "joint"          # the stage plan: joint (everything trains from step 0) | maptracker
                                    # (MapTracker's BEV pretraining, frozen-BEV warm-up, joint fine-tuning)
     upcycle_share: float = 0.0     # share of the vector path's steps with a dense FFN, then experts upcycled
@@ -69,6 +71,8 @@ class TrainConfig:
             raise ValueError("TrainConfig.warmup_steps, num_workers and total_steps must be >= 0")
         if self.amp not in ("none", "bf16", "fp16"):
             raise ValueError(f"TrainConfig.amp must be none, bf16 or fp16, got {self.amp!r}")
+        if self.compile not in ("off", "on"):
+            raise ValueError(f"TrainConfig.compile must be off or on, got {self.compile!r}")
         if not (0 < self.warmup_ratio <= 1 and 0 <= self.min_lr_ratio <= 1):
             raise ValueError("TrainConfig.warmup_ratio must be in (0, 1] and min_lr_ratio in [0, 1]")
 

@@ -52,6 +52,7 @@ from mapexpert import MapExpert
 from training.checkpoint import check_out_dir, load_checkpoint, stage_of
 from training.distributed import all_max, all_sum, init_distributed, wrap
 from training.learning_curve import LearningCurve
+from training.memory import keep_freed_memory
 from training.progress import Progress, describe_plan, stage_label, trim_log
 from training.run import Run, build_run, save
 from training.schedule import Budget, refit
@@ -194,7 +195,11 @@ def train_loop(run: Run, limit: int | None, budget: Budget, progress: Progress, 
             tracks = local >= stage.track_warmup * run.plan[k]
             progress.label = stage_label(k, len(stages), stage, tracks)
             micro = [next(run.loader) for _ in range(tc.accum_steps)]
+            t_step = time.perf_counter()
             parts, grad_norm = train_step(run, micro, stage, tracks)
+            if n == 0 and tc.compile == "on" and run.rank == 0:        # torch.compile runs in this step
+                print(f"train.compile=on: step {run.step + 1} took {time.perf_counter() - t_step:.1f} s, "
+                      f"compilation included", flush=True)
             run.step, n = run.step + 1, n + 1
             if upcycle_due(run):                                     # a lever: off unless train.upcycle_share
                 upcycle(run, k)
@@ -254,6 +259,7 @@ def train(cfg: RunConfig, out_dir, *, steps: int | None = None, minutes: float |
         raise ValueError(f"--steps must be >= 1 and --minutes > 0, got steps={steps}, minutes={minutes}")
     tc = cfg.train
     rank, world, dev = init_distributed(device)
+    keep_freed_memory()                                             # training/memory.py
     torch.set_num_threads(threads or (1 if dev.type == "cpu" else torch.get_num_threads()))
     run, evaluating = None, False
     eval_cmd = f"python eval.py --ckpt {ckpt_path} --out {out / 'eval'}"

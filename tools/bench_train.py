@@ -27,7 +27,9 @@ from config import make_config
 from datasets import make_dataset
 from mapexpert import MapExpert
 from train import clip_loss
-from training.stages import param_groups
+from training.compiled import compile_parts
+from training.memory import keep_freed_memory
+from training.stages import adamw
 
 
 class Variant:
@@ -38,8 +40,10 @@ class Variant:
         self.stage = self.cfg.stages[stage]
         torch.manual_seed(self.cfg.train.seed)
         self.model = MapExpert(self.cfg.model).train()
+        if self.cfg.train.compile == "on":               # compiled in the warm-up round
+            compile_parts(self.model, "cpu")
         self.model.freeze(self.stage.frozen)
-        self.optimizer = torch.optim.AdamW(param_groups(self.model, self.stage, self.cfg.train.lr))
+        self.optimizer = adamw(self.model, self.stage, self.cfg.train)
         self.batch = self.stage.batch_size or self.cfg.train.batch_size
         self.clip_len = self.stage.clip_len or self.cfg.data.clip_len
         self.cpu = self.wall = 0.0
@@ -100,6 +104,7 @@ def main(argv=None) -> list[Variant]:
     if args.steps < 1 or args.rounds < 1 or args.threads < 1:
         p.error("--steps, --rounds and --threads must be >= 1")
     torch.set_num_threads(args.threads)
+    keep_freed_memory()                      # as train.py does
     try:
         specs = [("config", [], 0)]
         for item in args.variant:

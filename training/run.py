@@ -17,6 +17,7 @@ from config import RunConfig, Stage
 from datasets import make_dataset
 from mapexpert import MapExpert
 from training.checkpoint import save_checkpoint, set_rng_state, stage_checkpoint
+from training.compiled import compile_parts
 from training.schedule import WarmupCosine
 
 
@@ -82,6 +83,8 @@ def build_run(cfg: RunConfig, ck: dict | None, ckpt: Path, rank: int, world: int
     np.random.seed(tc.seed)
     random.seed(tc.seed)
     model = MapExpert(cfg.model).to(dev)
+    if tc.compile == "on":
+        compile_parts(model, dev.type, log=print if rank == 0 else lambda s: None)
     scaler = torch.amp.GradScaler(dev.type, enabled=tc.amp == "fp16")
     if ck is None:
         plan = plan_stages(cfg.stages, total, len(data), tc.batch_size, tc.accum_steps * world)

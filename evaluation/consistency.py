@@ -14,10 +14,12 @@ ground truths):
   that make calculate_cmap.py's inputs (facts in docs/references.md §5), one by one:
   1. the input thresholds (`maptracker_inputs`): only the predictions MapTracker's tracker outputs
      (its "pos_results") are scored: each has a track id, and a score > MT_TRACK_THR = 0.5 if
-     its id was seen in an earlier frame of the scene (a track query: thr_track), else
+     its id was kept in the scene's previous frame (a track query: thr_track), else
      > MT_FIRST_THR = 0.4 on the scene's first frame and > MT_NEWBORN_THR = 0.6 after it (a
-     newborn: thr_det). A prediction without a track id is not scored (MapTracker gives a
-     detector's outputs ids with its prepare_pred_tracks.py first; not done here);
+     newborn: thr_det). An id lives on only through kept predictions, as in MapTracker's tracker:
+     a track dropped in one frame is a newborn if it comes back, under a new id. A prediction
+     without a track id is not scored (MapTracker gives a detector's outputs ids with its
+     prepare_pred_tracks.py first; not done here);
   2. the 20-point ground truth (`maptracker_inputs`): every ground-truth element is resampled to
      MT_GT_POINTS = 20 points evenly spaced in arc length (data_utils.get_gts) before both sides
      are resampled to the protocol's 200, so its corners between those points are cut;
@@ -44,6 +46,8 @@ Pieces of one clipped element share its instance id, so two tracks on two pieces
 (rare; a limitation of both).
 """
 from __future__ import annotations
+
+from itertools import count
 
 import numpy as np
 
@@ -98,20 +102,37 @@ def maptracker_inputs(preds: list[list[dict]], gts: list[list[MapElement]], scen
     (preds: per frame, dicts with "score" and "track_id"; gts: per frame, MapElements; scenes: the
     scene of each frame, each scene's frames in time order).
 
-    Returns (preds, gts): per frame the predictions MapTracker's tracker outputs, in their order
-    (an id seen in an earlier frame of the scene needs score > track_thr, a new one > first_thr
-    on the scene's first frame and > newborn_thr after it; no id, never), and the ground truth
-    resampled to MT_GT_POINTS points (a closed element closed first, so it stays a closed ring).
+    Returns (preds, gts): per frame the predictions MapTracker's tracker outputs, in their order,
+    and the ground truth resampled to MT_GT_POINTS points (a closed element closed first, so it stays
+    a closed ring). As in MapTracker's tracker, an id lives on only through kept predictions: an id
+    kept in the scene's previous frame is a track query, kept with score > track_thr; any other id
+    is a newborn, kept with score > first_thr on the scene's first frame and > newborn_thr after it,
+    under a new id if its own was given out before in the scene (a track that was dropped and comes
+    back is a new element there, MapTracker's ids never return); no id, never. Two predictions with
+    one id in a frame share its fate and its output id.
     """
-    seen: dict[str, set] = {}            # scene -> the track ids of its frames so far
+    top: dict[str, int] = {}                # scene -> its largest id: new output ids start above it
+    for f, frame in enumerate(preds):
+        top[scenes[f]] = max([top.get(scenes[f], -1), *(int(p.get("track_id", -1)) for p in frame)])
+    fresh = {scene: count(t + 1) for scene, t in top.items()}
+    alive: dict[str, dict[int, int]] = {}   # scene -> {id kept in its previous frame: its output id}
+    given: dict[str, set] = {}              # scene -> the output ids given out so far
     kept = []
     for f, frame in enumerate(preds):
-        first = scenes[f] not in seen
-        earlier = seen.setdefault(scenes[f], set())
-        ids = [int(p.get("track_id", -1)) for p in frame]
-        kept.append([p for p, i in zip(frame, ids, strict=True) if i >= 0 and p["score"] > (
-            track_thr if i in earlier else first_thr if first else newborn_thr)])
-        earlier.update(i for i in ids if i >= 0)
+        scene = scenes[f]
+        first, tracks, issued = scene not in alive, alive.get(scene, {}), given.setdefault(scene, set())
+        now, out = {}, []
+        for p in frame:
+            i = int(p.get("track_id", -1))
+            thr = track_thr if i in tracks else first_thr if first else newborn_thr
+            if i < 0 or not p["score"] > thr:
+                continue
+            if i not in now:                # a track keeps its id, a newborn its own unless given out before
+                now[i] = tracks[i] if i in tracks else i if i not in issued else next(fresh[scene])
+                issued.add(now[i])
+            out.append(p if now[i] == i else {**p, "track_id": now[i]})
+        alive[scene] = now
+        kept.append(out)
 
     twenty = iter(resample_ragged([traced(e) for frame in gts for e in frame], MT_GT_POINTS))
     return kept, [[MapElement(e.cls, next(twenty), e.closed, e.instance_id) for e in frame] for frame in gts]

@@ -63,33 +63,57 @@ def test_consistency_on_a_hand_made_track_sequence():
 
 @pytest.mark.parametrize("ids, kept", [((1, 1, 1, 1), 4),            # a steady track keeps every TP
                                        ((1, 1, 2, 2), 2),            # an id switch: the later TPs are FPs
-                                       ((1, 2, 1, 1), 3),            # back to the first id: counts again
+                                       ((1, 2, 1, 1), 1),            # the first id back: dropped in f1, so
+                                                                     # a new id in MapTracker's tracker
                                        ((-1, -1, -1, -1), 0)])       # no track id: MapTracker scores none
 def test_cmap_of_one_element_over_four_frames(ids, kept):
     """One divider in 4 frames, one TP per frame, scores 0.9 .. 0.6 (every one above MapTracker's
     thresholds); the TPs of the first track id stay. C-AP by hand: 1,1,2,2 -> TP TP FP FP:
-    (1 + 1) / 4; 1,2,1,1 -> TP FP TP TP, precisions 1, 2/3, 3/4, envelope 1, 3/4, 3/4:
-    (1 + 3/4 + 3/4) / 4; no ids -> no row: 0. Our cAP differs where the first id comes back (its
-    element was taken over, so 1/4) and without ids (a fresh track every frame: 1/4)."""
+    (1 + 1) / 4; 1,2,1,1 -> id 1 is not kept in f1, so in f2 it is a newborn under a new id (rule 1):
+    TP FP FP FP, 1/4; no ids -> no row: 0. Our cAP is 1/4 where the first id comes back too (its
+    element was taken over) and without ids (a fresh track every frame)."""
     preds = [[pred(0.05, 0.9 - 0.1 * k, i)] for k, i in enumerate(ids)]
     m = ev.chamfer_ap(preds, [[gt(0.0, 7)]] * 4, THR, ["s"] * 4)
     assert m["AP"]["divider"]["mean"] == 1.0
-    want = {4: 1, 2: Fraction(2, 4), 3: (1 + Fraction(3, 4) + Fraction(3, 4)) / 4, 0: 0}[kept]
+    want = {4: 1, 2: Fraction(2, 4), 1: Fraction(1, 4), 0: 0}[kept]
     assert m["C-AP"]["divider"] == table(want)
     assert m["cAP"]["divider"]["mean"] == pytest.approx(float(want) if kept in (4, 2) else 1 / 4)
 
 
 def test_rule_1_only_the_trackers_outputs_are_scored():
-    """MapTracker's tracker outputs: on a scene's first frame score > 0.4, later > 0.5 for an id seen
-    before (a track) and > 0.6 for a new one; no id, never. By hand, frame by frame (ids kept):
-    s1 f0: 1 at .45 yes, 2 at .40 no (not above), none at .99 no -> [1];
-    s1 f1: 1 at .55 yes (track), 3 at .55 no (newborn), 4 at .61 yes, 2 at .45 no (a track: id 2
-    was output in f0) -> [1, 4]; s2 f0: 1 at .41 yes (a new scene's first frame) -> [1]."""
+    """MapTracker's tracker outputs: on a scene's first frame score > 0.4, later > 0.5 for an id kept
+    in the previous frame (a track) and > 0.6 for any other; no id, never. By hand, frame by frame
+    (ids kept): s1 f0: 1 at .45 yes, 2 at .40 no (not above), none at .99 no -> [1];
+    s1 f1: 1 at .55 yes (track), 3 at .55 no (newborn), 4 at .61 yes, 2 at .45 no (a newborn: id 2
+    was not output in f0) -> [1, 4]; s2 f0: 1 at .41 yes (a new scene's first frame) -> [1]."""
     frames = [[(1, 0.45), (2, 0.40), (-1, 0.99)], [(1, 0.55), (3, 0.55), (4, 0.61), (2, 0.45)], [(1, 0.41)]]
     preds = [[pred(0.0, s, i) for i, s in f] for f in frames]
     kept, _ = consistency.maptracker_inputs(preds, [[]] * 3, ["s1", "s1", "s2"])
     assert [[p["track_id"] for p in f] for f in kept] == [[1], [1, 4], [1]]
     assert kept[1][1] is preds[1][2]                                  # the dicts themselves, in order
+
+
+def test_rule_1_an_id_lives_on_only_through_kept_predictions():
+    """MapTracker's tracker passes an id on only through a kept prediction (MapDetectorHead's
+    prepare_temporal_propagation), so a track dropped in one frame is a newborn when it comes back,
+    under a new id. One id over 5 frames, by hand: .7 kept (first frame: > .4); .45 dropped (a
+    track needs > .5); .55 dropped (a newborn again: needs > .6; the reading "seen before" kept it);
+    .65 kept as a new element, a new id; .55 kept (a track again, under the new id). Beside it, a
+    scene whose first frame has .45 (kept: > .4 there) and two ids in one frame."""
+    scores = [0.7, 0.45, 0.55, 0.65, 0.55]
+    preds = [[pred(0.0, s, 5)] for s in scores] + [[pred(0.0, 0.45, 2), pred(3.0, 0.38, 3)],
+                                                   [pred(0.0, 0.52, 2), pred(3.0, 0.55, 3)]]
+    kept, _ = consistency.maptracker_inputs(preds, [[]] * 7, ["a"] * 5 + ["b"] * 2)
+    ids = [[p["track_id"] for p in f] for f in kept]
+    assert [len(f) for f in ids] == [1, 0, 0, 1, 1, 1, 1]
+    assert ids[0] == [5] and ids[3][0] not in (5, -1) and ids[4] == ids[3]     # back as a new id, kept on
+    assert [p["score"] for f in kept[:5] for p in f] == [0.7, 0.65, 0.55]
+    assert ids[5:] == [[2], [2]]                       # id 3 at .38 not kept, so at .55 a newborn: no
+
+    # the C-AP of the 5 frames of scene a (one divider in each): the first id owns the divider, so
+    # the returning track's two TPs are FPs. Ranked .7 TP, .65 FP, .55 FP over 5 ground truths: 1/5.
+    m = ev.chamfer_ap(preds[:5], [[gt(0.0, 7)]] * 5, THR, ["a"] * 5)
+    assert m["C-AP"]["divider"] == table(Fraction(1, 5))
 
 
 def square(x0, y0, side=4.0):
@@ -184,18 +208,18 @@ def reference_cmap(preds, gts, scenes, thresholds):
     greedy TP rule by np.argsort(-score), predicted id -> matched instance (-1 unmatched) in a dict
     filled in the frame's order, gt_flag per scene and class over every row; then per class the
     area AP of all rows by score, recall over all ground truths."""
-    first, seen, kept = set(), {}, []
-    for f, frame in enumerate(preds):          # the tracker's outputs
-        earlier = seen.setdefault(scenes[f], set())
-        is_first = scenes[f] not in first
-        first.add(scenes[f])
-        keep = []
+    prop, kept, newborn = {}, [], iter(range(1000, 10**6))
+    for f, frame in enumerate(preds):          # the tracker's outputs, as prepare_temporal_propagation
+        is_first = scenes[f] not in prop       # makes them: only the kept pass their global id on, and
+        tracks = prop.get(scenes[f], {})       # every newborn gets the next global id
+        now, keep = {}, []
         for p in frame:
             i = p["track_id"]
-            thr = 0.5 if i in earlier else 0.4 if is_first else 0.6
+            thr = 0.5 if i in tracks else 0.4 if is_first else 0.6
             if i >= 0 and p["score"] > thr:
-                keep.append(p)
-        earlier.update(p["track_id"] for p in frame if p["track_id"] >= 0)
+                now.setdefault(i, tracks[i] if i in tracks else next(newborn))   # twins: one query
+                keep.append({**p, "track_id": now[i]})
+        prop[scenes[f]] = now
         kept.append(keep)
     gts200 = [[(e.cls, e.instance_id, interp(interp(e.points, 20), 200)) for e in frame] for frame in gts]
     num_gts = {c: sum(e.cls == c for frame in gts for e in frame) for c in range(len(CLASSES))}

@@ -48,6 +48,8 @@ class TrainConfig:
     seed: int = 0                  # seeds parameters, data order and every random draw
     amp: str = "none"              # mixed precision of the forward: none | bf16 | fp16 (torch.autocast; fp16
                                    # with a GradScaler); the losses and the matching stay float32
+    init: str = ""                 # weights to start from (train.py --init: a weights file or a checkpoint,
+                                   # weights only; training/weights.py); "": from scratch
     compile: str = "off"           # torch.compile of the image backbone: off | on (training/compiled.py;
                                    # it does not pay on the toy model on a CPU, docs/benchmarks.md)
     stages: str = "joint"          # the stage plan: joint (everything trains from step 0) | maptracker

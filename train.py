@@ -58,6 +58,7 @@ from training.run import Run, build_run, save
 from training.schedule import Budget, refit
 from training.signals import Interrupt, StopSignals, stop_signal
 from training.stages import start_stage, upcycle, upcycle_due
+from training.weights import without_trained_stages
 
 # --------------------------------------------------------------------------- the clip
 
@@ -335,6 +336,7 @@ def main(argv=None, clock=time.perf_counter) -> dict | None:
                "  python train.py --preset toy --steps 200 --set model.use_experts=false "
                "--set model.fusion=none  # baseline\n"
                "  python train.py --resume runs/toy/ckpt.pt --steps 500          # continue exactly\n"
+               "  python train.py --preset toy --init checkpoints/toy_bev.pt --minutes 10   # shipped BEV\n"
                "  python train.py --preset toy --print-config                    # every setting of the run\n"
                "  torchrun --nproc_per_node 2 train.py --preset toy --steps 500 --out runs/ddp\n"
                "  python train.py --preset nuscenes --data nuscenes --dataroot /data/nuscenes "
@@ -363,6 +365,12 @@ def main(argv=None, clock=time.perf_counter) -> dict | None:
                    help="run folder (default runs/<preset>; on --resume the checkpoint's folder)")
     p.add_argument("--resume", default=None, metavar="CKPT",
                    help="continue exactly from a checkpoint (bit for bit with the same --threads)")
+    p.add_argument("--init", default=None, metavar="WEIGHTS",
+                   help="start a new run from trained weights (a weights file such as "
+                        "checkpoints/toy_bev.pt, or a checkpoint's weights): its parts take the file's "
+                        "tensors, the rest starts fresh; the optimiser, schedule and data order are new; a "
+                        "stage that would train only the BEV path is skipped when the file brings it "
+                        "(training/weights.py)")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"),
                    help="default: auto (CUDA when there is one)")
     p.add_argument("--threads", type=int, default=None,
@@ -403,6 +411,13 @@ def _run(args, clock) -> dict | None:
             cfg.train.total_steps = load_checkpoint(args.resume)["config"].train.total_steps
         elif not args.resume and not explicit_total and args.steps:
             cfg.train.total_steps = args.steps      # a fresh --steps N run: its stages share N steps
+    if args.init:
+        if args.resume:
+            raise ValueError("--init starts a new run from weights, --resume continues one: give one of them")
+        cfg.train.init = args.init
+        cfg, skipped = without_trained_stages(cfg, args.init)
+        if skipped:
+            print(f"--init {args.init}: the BEV path comes trained, so stage(s) {skipped} are skipped")
     if args.print_config:
         print_config(cfg or load_checkpoint(args.resume)["config"])
         return None

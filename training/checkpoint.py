@@ -147,13 +147,50 @@ def load_checkpoint(path, expect: RunConfig | None = None) -> dict:
     return ckpt
 
 
-def load_model(path, device="cpu") -> tuple[nn.Module, dict]:
-    """The MapExpert of a checkpoint, in eval mode on `device`, and the checkpoint (load_checkpoint)."""
-    ckpt = load_checkpoint(path)
-    model = MapExpert(ckpt["config"].model)
+WEIGHTS_FORMAT = "mapexpert-weights-1"   # a model's weights alone (training/weights.py writes them)
+
+
+def read_weights(path) -> dict:
+    """The weights of a weights file (training/weights.py) or of a train.py checkpoint, without any
+    optimiser state: {"config": RunConfig, "parts": the parts it holds ("model": all), "model": the
+    tensors in float32, "step": the steps trained, "last_stage": the stage of the last one (as
+    load_checkpoint's)}. FileNotFoundError / ValueError name the path."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
     try:
-        model.load_state_dict(ckpt["model"])
+        f = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:                      # truncated, not a torch file, unpickling refused, ...
+        raise ValueError(f"{path}: cannot be read, the file is corrupt or not a checkpoint "
+                         f"({type(e).__name__})") from e
+    kind = f.get("format") if isinstance(f, dict) else None
+    if kind == CKPT_FORMAT:
+        ck = load_checkpoint(path)
+        return {"config": ck["config"], "parts": ["model"], "model": ck["model"], "step": ck["step"],
+                "last_stage": ck["last_stage"]}
+    if kind != WEIGHTS_FORMAT or any(k not in f for k in ("config", "parts", "model", "step", "last_stage")):
+        raise ValueError(f"{path}: neither a train.py checkpoint ({CKPT_FORMAT}) nor a weights file "
+                         f"({WEIGHTS_FORMAT})")
+    try:
+        cfg = config_from_dict(f["config"])
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from e
+    state = {k: v.float() if v.is_floating_point() else v for k, v in f["model"].items()}
+    return {"config": cfg, "parts": list(f["parts"]), "model": state, "step": f["step"],
+            "last_stage": f["last_stage"]}
+
+
+def load_model(path, device="cpu") -> tuple[nn.Module, dict]:
+    """The MapExpert of a train.py checkpoint or of a whole-model weights file, in eval mode on
+    `device`, and what describes it: {"config", "step", "last_stage"} (load_checkpoint's keys)."""
+    w = read_weights(path)
+    if "model" not in w["parts"]:
+        raise ValueError(f"{path}: holds only {w['parts']}, not a whole model (start a run from it with "
+                         f"train.py --init)")
+    model = MapExpert(w["config"].model)
+    try:
+        model.load_state_dict(w["model"])
     except RuntimeError as e:
         raise ValueError(f"checkpoint {path}: its weights do not fit the model of its own configuration "
                          f"({str(e).splitlines()[0]})") from e
-    return model.to(device).eval(), ckpt
+    return model.to(device).eval(), {k: w[k] for k in ("config", "step", "last_stage")}

@@ -19,6 +19,7 @@ from mapexpert import MapExpert
 from training.checkpoint import save_checkpoint, set_rng_state, stage_checkpoint
 from training.compiled import compile_parts
 from training.schedule import WarmupCosine
+from training.weights import load_into
 
 
 @dataclass
@@ -83,6 +84,8 @@ def build_run(cfg: RunConfig, ck: dict | None, ckpt: Path, rank: int, world: int
     np.random.seed(tc.seed)
     random.seed(tc.seed)
     model = MapExpert(cfg.model).to(dev)
+    if ck is None and tc.init:                                  # --init: the file's parts, the rest fresh
+        load_into(model, tc.init)
     if tc.compile == "on":
         compile_parts(model, dev.type, log=print if rank == 0 else lambda s: None)
     scaler = torch.amp.GradScaler(dev.type, enabled=tc.amp == "fp16")

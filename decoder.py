@@ -11,10 +11,8 @@ cross-attention, sparse map-element experts). The tracking scheme follows MapTra
   (denormalise, apply prev2curr, renormalise, clip to [0, 1]) and their embeddings are
   updated by a small network of that pose. Both come from the previous frame detached, so
   no gradient crosses frames through the queries; the pose network trains on the current frame.
-- TQ_init: the fresh learned queries, with reference polylines predicted from their embedding,
-  or, with ModelConfig.query_select (this project's option, off by default: the two-stage query
-  selection of Deformable DETR / DINO), placed on the top-scoring cells of a dense BEV score map
-  (`select_references`) while their content stays learned (DINO's "mixed" query selection).
+- TQ_init: the fresh learned queries, with reference polylines predicted from their embedding
+  (or given by the caller: `learned_refs=False`, the query selection of levers/query_select.py).
 - TQ(t) has a fixed size: `max_tracks` track slots (empty ones are padding) followed by the
   `num_queries` fresh queries, with a mask. Padding is never attended (key padding mask),
   routes to no expert and counts in no statistic; its class logits are PAD_LOGIT (score 0).
@@ -29,22 +27,10 @@ refined in inverse-sigmoid space (Deformable DETR's iterative refinement):
 
 The positional query of both attentions is an MLP of the layer's reference polyline,
 
-    pos_l = MLP(phi(ref_l)),    phi = the 2P raw coordinates (model.query_pos="mlp", MapTracker's
-                                  form) or their sine embedding (model.query_pos="sine"),
+    pos_l = MLP(phi(ref_l)),    phi = the 2P raw coordinates (MapTracker's form),
 
-so a query's attention always follows where its polyline now is. "sine" is a departure from
-MapExpert (off in every paper preset): the convergence lever of DAB-DETR (arXiv 2201.12329) and
-Conditional DETR (arXiv 2108.06152), whose positional queries are sine embeddings of the anchor
-boxes, carried over to polylines by MapQR (arXiv 2402.17430; docs/references.md §12). What
-changes against "mlp" is only phi: each coordinate c in [0, 1] becomes F features
-sin / cos(2 pi c / 10000^(2k / F)), k = 0 .. F/2 - 1 (`sine_embed`, MapQR's
-gen_sineembed_for_position), so that nearby and distant polylines get well separated,
-high-frequency positional queries where the raw coordinates give one smooth linear map. This
-project's reading: one positional query per element, the MLP of the concatenated embeddings of
-its P vertices (F = D / 4 per coordinate, rounded down to even: an input of P * D / 2), used
-where the raw one is, in self-attention and in the deformable cross-attention; MapQR instead
-gives each vertex its own positional query in its cross-attention (a linear map of that
-vertex's embedding, F = D / 2) and none in self-attention.
+so a query's attention always follows where its polyline now is (`phi` may be another map of the
+polyline: the sine positional queries of levers/sine_queries.py).
 
 Point coordinates are the normalised (u, v) = ((x + rx/2) / rx, (y + ry/2) / ry) of
 docs/conventions.md "Coordinates"; the BEV row 0 is at y = +ry/2, so the sampling location of
@@ -56,34 +42,19 @@ import math
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from bev_encoder import DeformableAttention
 from data import from_uv, to_uv
-from experts import RouterOutput, SparseExperts, SwiGLU, upcycled
-from lwmd import cell_centres
+from experts import RouterOutput, SparseExperts, SwiGLU
 
 PAD_LOGIT = -1e4   # class logit of padding slots: sigmoid score 0, never a detection or a track
-QUERY_POS = ("mlp", "sine")   # phi of the positional query: raw coordinates | their sine embedding
 
 
 def inverse_sigmoid(x: Tensor, eps: float = 1e-5) -> Tensor:
     """log(x / (1 - x)), with x clamped to [eps, 1 - eps] so that clipped points stay finite."""
     x = x.clamp(eps, 1 - eps)
     return torch.log(x / (1 - x))
-
-
-def sine_embed(points: Tensor, feats: int, temperature: float = 10000.0) -> Tensor:
-    """The sine embedding of normalised points (..., 2) -> (..., 2 * feats): for each coordinate c
-    (u, then v), feats values [sin(w_0 c), cos(w_0 c), sin(w_1 c), cos(w_1 c), ...] with
-    w_k = 2 pi / temperature^(2k / feats) (DAB-DETR's / MapQR's gen_sineembed_for_position)."""
-    if feats < 2 or feats % 2:
-        raise ValueError(f"sine_embed: feats must be even and >= 2, got {feats}")
-    k = torch.arange(feats // 2, dtype=points.dtype, device=points.device)
-    omega = 2 * math.pi / temperature ** (2 * k / feats)                       # (feats / 2,)
-    angle = points[..., None] * omega                                          # (..., 2, feats / 2)
-    return torch.stack([angle.sin(), angle.cos()], -1).flatten(-3)
 
 
 def bev_locations(points: Tensor) -> Tensor:
@@ -171,7 +142,7 @@ class Queries:
     prev_index: Tensor  # (B, Q) long, source index in the previous frame's output, -1 otherwise
     ids: Tensor         # (B, Q) long, track ids of track queries, -1 otherwise
     attn_mask: Tensor | None = None   # (Q, Q) bool self-attention mask, True = may not attend; None
-                                      # = all may (denoising.py sets it for its training-only queries)
+                                      # = all may (levers/denoising.py sets it for its queries)
 
 
 class DecoderLayer(nn.Module):
@@ -205,18 +176,20 @@ class DecoderLayer(nn.Module):
 class SparseExpertDecoder(nn.Module):
     """Tracking queries -> per-layer class logits and polylines (deep supervision)."""
 
-    def __init__(self, cfg):
+    def __init__(self, cfg, phi: nn.Module | None = None, learned_refs: bool = True):
+        """cfg: a ModelConfig; phi: the positional query's input map of a reference polyline (B, Q, P,
+        2) -> (B, Q, phi.width), None for its 2P raw coordinates; learned_refs: the fresh queries'
+        reference polylines are learned here (else the caller gives them to `queries`)."""
         super().__init__()
         D, P = cfg.dec_dim, cfg.num_points
         self.roi, self.num_points, self.max_tracks = cfg.roi, P, cfg.max_tracks
         self.input_proj = nn.Conv2d(cfg.bev_dim, D, 1)                       # BEV channels -> decoder width
         self.query_embed = nn.Embedding(cfg.num_queries, D)                  # TQ_init
-        # its reference polyline, learned; with query selection the caller gives it instead
-        self.ref_embed = None if cfg.query_select else nn.Linear(D, 2 * P)
+        self.ref_embed = nn.Linear(D, 2 * P) if learned_refs else None      # its reference polyline
         self.pose_update = PoseUpdate(D, cfg.roi)
-        self.sine_feats = 2 * max(1, D // 8) if cfg.query_pos == "sine" else 0   # F ~ D/4; 0: raw
-        pos_in = P * 2 * self.sine_feats if self.sine_feats else 2 * P
-        self.query_pos = nn.Sequential(nn.Linear(pos_in, D), nn.ReLU(inplace=True), nn.Linear(D, D))
+        self.phi = phi
+        self.query_pos = nn.Sequential(nn.Linear(phi.width if phi is not None else 2 * P, D),
+                                       nn.ReLU(inplace=True), nn.Linear(D, D))
         self.layers = nn.ModuleList(
             DecoderLayer(D, cfg.dec_heads, P, cfg.dec_points, cfg.use_experts, cfg.expert_hidden,
                          cfg.num_experts, cfg.top_k, cfg.jitter_std) for _ in range(cfg.decoder_layers))
@@ -228,35 +201,21 @@ class SparseExpertDecoder(nn.Module):
         nn.init.zeros_(self.reg_head[-1].weight)                             # first refinement: none
         nn.init.zeros_(self.reg_head[-1].bias)
 
-    def upcycle(self, num_experts: int, top_k: int, jitter_std: float, noise_std: float,
-                router_std: float) -> dict:
-        """Sparse upcycling, in place: every layer's dense SwiGLU becomes experts.upcycled(it).
-        Returns {new expert parameter: the dense parameter it was copied from}."""
-        sources = {}
-        for i, layer in enumerate(self.layers):
-            if not isinstance(layer.ffn, SwiGLU):
-                raise ValueError(f"SparseExpertDecoder.upcycle: layer {i} has no dense FFN to upcycle")
-            dense = layer.ffn
-            layer.ffn = upcycled(dense, num_experts, top_k, jitter_std, noise_std, router_std)
-            sources |= {p: d for e in layer.ffn.experts for p, d in zip(e.parameters(), dense.parameters(),
-                                                                        strict=True)}
-        return sources
-
     def queries(self, B: int, tracks: Tracks | None, prev2curr: Tensor | None,
-                score: Tensor | None = None) -> Queries:
+                fresh_ref: Tensor | None = None) -> Queries:
         """TQ(t) for a batch of B. tracks: the previous frame's (samples without history must
         already have empty slots) or None; prev2curr (B, 4, 4) float64 when tracks is given;
-        score (B, H, W): the BEV score map of query selection (`cell_scores`), given exactly when
-        query_select is on."""
+        fresh_ref (B, N, P, 2): TQ_init's reference polylines, given exactly when they are not
+        learned here (learned_refs=False)."""
         T, P, N = self.max_tracks, self.num_points, self.query_embed.num_embeddings
-        if (score is None) != (self.ref_embed is not None):
-            raise ValueError("SparseExpertDecoder.queries: score is given exactly when query_select is on")
+        if (fresh_ref is None) != (self.ref_embed is not None):
+            raise ValueError("SparseExpertDecoder.queries: fresh_ref is given exactly when the decoder "
+                             "learns no references of its own (learned_refs=False)")
         w = self.query_embed.weight
         fresh = w[None].expand(B, N, -1)
-        if score is None:
+        if fresh_ref is None:
             fresh_ref = self.ref_embed(w).sigmoid().view(1, N, P, 2).expand(B, N, P, 2)
-        else:
-            fresh_ref = select_references(score, N, self.roi, P).to(w.dtype)
+        fresh_ref = fresh_ref.to(w.dtype)
         dev = w.device
         if tracks is None:
             t_embed, t_ref = w.new_zeros(B, T, w.shape[1]), w.new_full((B, T, P, 2), 0.5)
@@ -285,8 +244,7 @@ class SparseExpertDecoder(nn.Module):
         B, Q = mask.shape
         layers, routers = [], []
         for layer in self.layers:
-            phi = sine_embed(ref, self.sine_feats) if self.sine_feats else ref
-            pos = self.query_pos(phi.flatten(2))
+            pos = self.query_pos(self.phi(ref) if self.phi is not None else ref.flatten(2))
             x, router = layer(x, pos, ref, mask, value, q.attn_mask)
             if router is not None:
                 routers.append(router)
@@ -296,27 +254,3 @@ class SparseExpertDecoder(nn.Module):
             layers.append({"logits": logits, "points": points, "embed": x})
             ref = points.detach()
         return layers, routers, x, value
-
-
-def cell_scores(seg_logits: Tensor, bev_hw: tuple[int, int]) -> Tensor:
-    """The dense score map of query selection: the segmentation head's logits (B, 3, Hs, Ws), max
-    over the classes and max-pooled onto the BEV grid (so a one-cell line survives) -> (B, H, W)."""
-    return F.adaptive_max_pool2d(seg_logits.amax(1, keepdim=True), bev_hw)[:, 0]
-
-
-def select_references(score: Tensor, k: int, roi, num_points: int) -> Tensor:
-    """Query selection: the k top-scoring BEV cells, best first, each as a reference polyline.
-
-    score (B, H, W) on the BEV layout (docs/conventions.md "BEV layout"). Cell (i, j) becomes a
-    straight segment along x through its centre (x_j, y_i), one cell long, its num_points evenly
-    spaced from x_j - rx / 2W to x_j + rx / 2W: the polyline stays inside the cell and the
-    refinement grows it into the element. Returns (B, k, P, 2) normalised, in score's dtype.
-    The selection is a hard top-k without gradient (the score map is trained by its own loss).
-    """
-    B, H, W = score.shape
-    top = score.detach().flatten(1).topk(k, dim=1).indices                          # (B, k) i * W + j
-    xs, ys = cell_centres(roi, H, W, dtype=score.dtype, device=score.device)
-    x, y = xs[top % W], ys[top.div(W, rounding_mode="floor")]                       # (B, k) metres
-    along = torch.linspace(-0.5, 0.5, num_points, dtype=score.dtype, device=score.device) * (roi[0] / W)
-    xy = torch.stack([x[..., None] + along, y[..., None].expand(B, k, num_points)], -1)
-    return to_uv(xy, roi)

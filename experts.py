@@ -35,14 +35,6 @@ Readings of the paper where it is ambiguous (this project's choices):
   default sigma = 1e-3 is the best column of Table 8.
 - Padding: padded tokens route nowhere (`topk_idx = -1`, `topk_weight = 0`), output zero, and
   count nowhere in the balance loss or the routing statistics.
-
-Upcycling (`upcycled`) is a departure from MapExpert (off in every paper preset: the training
-loop's train.upcycle_share): Sparse Upcycling (Komatsuzaki et al., arXiv 2212.05055) trains the
-model dense first and then initialises every expert of a layer as a copy of its trained dense
-FFN, the router fresh (docs/references.md §12). Since the top-K weights of Eq. 4 sum to 1, a
-layer of equal experts computes exactly its dense FFN for every token, whatever the router says:
-the switch does not move the model, and the experts, made different by a small relative noise
-W (1 + sigma eps) and then by the tokens each receives, specialise from there.
 """
 from __future__ import annotations
 
@@ -158,29 +150,6 @@ class SparseExperts(nn.Module):
         out = out * r.topk_weight.reshape(-1)[order, None]          # R_i(x) E_i(x)
         y = out.new_zeros(B * Q, D).index_add(0, token, out)        # Eq. 5: sum over the K choices
         return y.view(B, Q, D), r
-
-
-ROUTER_STD = 0.02       # std of the fresh router's weights at upcycling (small: near-uniform routing)
-
-
-def upcycled(dense: SwiGLU, num_experts: int, top_k: int, jitter_std: float = JITTER_STD,
-             noise_std: float = 0.0, router_std: float = ROUTER_STD) -> SparseExperts:
-    """A SparseExperts layer whose every expert is a copy of `dense`, each weight W times
-    (1 + noise_std * eps), eps ~ N(0, 1) drawn per expert and entry, and whose router weights are
-    N(0, router_std^2) (zero for router_std = 0). With noise_std = 0 its output equals dense(x)
-    for every token (Eq. 5 with equal experts and weights summing to 1). On dense's device and
-    dtype; random draws from the global generator."""
-    if noise_std < 0 or router_std < 0:
-        raise ValueError(f"upcycled: noise_std and router_std must be >= 0, got {noise_std}, {router_std}")
-    w = dense.w2.weight
-    layer = SparseExperts(dense.w2.out_features, dense.w2.in_features, num_experts, top_k,
-                          jitter_std).to(device=w.device, dtype=w.dtype)
-    with torch.no_grad():
-        nn.init.normal_(layer.router.weight, std=router_std)
-        for expert in layer.experts:
-            for p, src in zip(expert.parameters(), dense.parameters(), strict=True):
-                p.copy_(src * (1 + noise_std * torch.randn_like(src)))
-    return layer
 
 
 def balance_loss(r: RouterOutput, alpha: float) -> Tensor:

@@ -15,11 +15,9 @@ MapTracker"); facts in docs/references.md §1 and §4. The weights and the hyper
 - L_expert-balance: experts.balance_loss (Eq. 8-10) per decoder layer, summed over the layers.
 Cls and reg are applied to every decoder layer (deep supervision) and to the slice branch, and
 normalised by the number of ground-truth elements (DETR's num_boxes, averaged over processes).
-With denoising training (ModelConfig.dn_groups, denoising.py) the denoising queries' cls and reg,
-each against the element it was made from and averaged over the groups, are added into L_cls and
-L_reg with the same weights and normaliser, through every layer (`dn_loss`); PARTS stay the same.
-The training-only levers add weighted terms of their own, zero when off: "mask" (the instance
-masks of model.mask_aux on each layer's matching, mask_head.py) and "pv_seg" (pv_seg.py).
+The levers of other papers (levers/, off in every preset) reach the loss through one seam: the
+prediction sets whose matching they know (levers.prematched: the denoising queries, added into
+L_cls and L_reg) and their own weighted terms (levers.loss_terms, PARTS after Eq. 11's).
 
 Matching (MapTracker's assigner, track-aware): a track query follows the ground-truth element
 its source query was matched to in the previous frame (by instance id) and is background once
@@ -41,11 +39,9 @@ import torch.nn.functional as F
 from scipy.optimize import linear_sum_assignment
 from torch import Tensor
 
-from data import from_uv, to_uv
-from denoising import DNTargets
+import levers
+from data import to_uv
 from experts import balance_loss
-from mask_head import mask_loss
-from pv_seg import pv_seg_loss
 
 FRESH, BACKGROUND = -1, -2     # `follow` codes of a query: free to match / must be background
 
@@ -231,12 +227,6 @@ def frame_targets(batch, t: int, roi: tuple[float, float]) -> FrameTargets:
                         tuple(batch.images.shape[-2:]))
 
 
-def dn_targets(tg: FrameTargets) -> DNTargets:
-    """The ground truth the model's denoising queries are made from: ordering 0 of permuted_targets
-    is each element's own point order."""
-    return DNTargets(tg.labels, tg.perms[:, :, 0], tg.mask)
-
-
 def pair_loss(logits: Tensor, points: Tensor, query_mask: Tensor, b: Tensor, q: Tensor, e: Tensor,
               tg: FrameTargets, num_pos: float, cfg: LossConfig) -> tuple[Tensor, Tensor]:
     """L_cls and L_reg of queries paired with their ground-truth elements (every other query is
@@ -304,27 +294,8 @@ def detection_loss(pred: dict, query_mask: Tensor, follow: Tensor, tg: FrameTarg
     return cls, reg, assigned_ids(matched, follow, tg), matched
 
 
-def dn_loss(dn_layers: list[dict], tg: FrameTargets, num_pos: float,
-            cfg: LossConfig) -> tuple[Tensor, Tensor]:
-    """L_cls and L_reg of the denoising queries (FrameOutput.dn), no matching: query g * E + e is
-    the noised copy of element e (denoising.Denoising), so it is paired with element e; summed over
-    the layers, averaged over the G groups.
-
-    dn_layers: per layer {"logits": (B, G*E, C), "points": (B, G*E, P, 2)}; tg: the frame's targets
-    the model got as dn_targets(tg). Returns (cls, reg)."""
-    E = tg.mask.shape[1]
-    G = max(dn_layers[0]["logits"].shape[1] // max(E, 1), 1)     # (no element in the batch: no query)
-    mask = tg.mask.repeat(1, G)                                   # (B, G*E) real denoising queries
-    b, k = mask.nonzero(as_tuple=True)
-    cls = reg = tg.seg.new_zeros(())
-    for pred in dn_layers:
-        c, r = pair_loss(pred["logits"], pred["points"], mask, b, k, k % E, tg, num_pos, cfg)
-        cls, reg = cls + c / G, reg + r / G
-    return cls, reg
-
-
 PARTS = ("cls", "reg", "seg", "dice", "balance",   # the weighted terms of Eq. 11, they sum to the loss
-         "mask", "pv_seg")                          # and those of the levers (zero when off)
+         *levers.TERMS)                             # with the levers' (zero when off)
 
 
 def frame_loss(out, tg: FrameTargets, follow: Tensor, num_pos: Tensor, cfg: LossConfig
@@ -332,7 +303,7 @@ def frame_loss(out, tg: FrameTargets, follow: Tensor, num_pos: Tensor, cfg: Loss
     """Eq. 11 for one frame, with deep supervision on every decoder layer and the slice branch.
 
     out: mapexpert.FrameOutput; follow: (B, Q) from follow_ids; num_pos: scalar normaliser.
-    Returns (loss, parts (7,) detached, in PARTS order, assigned (B, Q): the last layer's matching,
+    Returns (loss, parts detached, in PARTS order, assigned (B, Q): the last layer's matching,
     which the next frame's track queries follow; None when the model ran without its vector path).
     """
     if out.seg.shape != tg.seg.shape:
@@ -348,24 +319,17 @@ def frame_loss(out, tg: FrameTargets, follow: Tensor, num_pos: Tensor, cfg: Loss
         cls, reg = cls + w * c, reg + w * r
     if out.layers:
         assigned = assigned_ids(pairs[len(out.layers) - 1], follow, tg)     # the last layer's
-        pairs = pairs[:len(out.layers)]                          # mask_loss reads the layers' matchings
-    if out.dn is not None:                                       # denoising training (denoising.py)
-        c, r = dn_loss(out.dn, tg, num_pos, cfg)
-        cls, reg = cls + c, reg + r
+        pairs = pairs[:len(out.layers)]                          # the layers' matchings, for the levers
+    for pred, query_mask, matched, w in levers.prematched(out.levers, tg):   # sets matched already
+        c, r = pair_loss(pred["logits"], pred["points"], query_mask, *matched, tg, num_pos, cfg)
+        cls, reg = cls + w * c, reg + w * r
     seg = sigmoid_focal(out.seg, tg.seg, cfg.focal_alpha, cfg.focal_gamma).mean()
     dice = dice_loss(out.seg, tg.seg)
     if out.router:                                               # Eq. 8, summed over decoder layers
         balance = sum(balance_loss(r, cfg.balance_alpha) for r in out.router)
     else:
         balance = out.seg.new_zeros(())
-    mask = pv = out.seg.new_zeros(())                            # the levers' terms
-    xy = from_uv(tg.perms[:, :, 0], tg.roi) if out.masks is not None or out.pv_seg is not None else None
-    if out.masks is not None:                                    # instance masks (mask_head.py)
-        m_bce, m_dice = mask_loss(out.masks, pairs, xy, tg.closed, tg.labels, tg.mask, tg.roi, num_pos)
-        mask = cfg.mask_weight * m_bce + cfg.mask_dice_weight * m_dice
-    if out.pv_seg is not None:                                   # perspective view (pv_seg.py)
-        p_bce, p_dice = pv_seg_loss(out.pv_seg, xy, tg.labels, tg.mask, tg.ego2img, tg.image_hw)
-        pv = cfg.pv_seg_weight * p_bce + cfg.pv_dice_weight * p_dice
-    parts = torch.stack([cfg.cls_weight * cls, cfg.reg_weight * reg, cfg.seg_weight * seg,
-                         cfg.dice_weight * dice, cfg.balance_weight * balance, mask, pv])   # Eq. 11 terms
+    parts = torch.stack([cfg.cls_weight * cls, cfg.reg_weight * reg, cfg.seg_weight * seg,   # Eq. 11
+                         cfg.dice_weight * dice, cfg.balance_weight * balance,
+                         *levers.loss_terms(out.levers, pairs, tg, num_pos, cfg)])
     return parts.sum(), parts.detach(), assigned

@@ -20,23 +20,20 @@ component; `--bench` adds the inference frames per second, batch 1.
 """
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
+import levers
 from backbone import RESNET_DEPTHS, ImageBackbone
 from bev_encoder import BEVEncoder
 from data import from_uv
-from decoder import QUERY_POS, Queries, SparseExpertDecoder, Tracks, cell_scores, noisy_pose
-from denoising import Denoising, DNTargets, split_denoising
-from experts import JITTER_STD, ROUTER_STD, RouterOutput
+from decoder import Queries, SparseExpertDecoder, Tracks, noisy_pose
+from experts import JITTER_STD, RouterOutput
 from lidar import ConvFuser, PillarBEV
 from lwmd import FUSION_KINDS, align_bev, make_fusion, relative_pose
-from mask_head import MaskHead
-from pv_seg import PVSegHead
 from seg_head import SegHead, TruthBEV
 from slice_head import SliceHead
 
@@ -97,15 +94,15 @@ class ModelConfig:
     top_k: int = 2                                   # K experts per token (paper 2)
     expert_hidden: int = 704                         # SwiGLU hidden: 2/3 of MapTracker's 1024 FFN, to x64
     jitter_std: float = JITTER_STD                   # router input jitter (App. B, Table 8)
-    # convergence aids of the DETR family (this project's, off by default: not the paper's model)
+    # the levers: convergence aids of other papers (levers/), off in every preset, not the paper's model
     query_select: bool = False                       # fresh queries' references on the top seg-score cells
-    dn_groups: int = 0                               # denoising groups, training only (denoising.py); 0 off
+    dn_groups: int = 0                               # denoising groups, training only; 0 off
     dn_shift_noise: float = 2.0                      # metres, U(-a, a) shift of each noised GT element
     dn_point_noise: float = 0.5                      # metres, U(-b, b) jitter of each of its vertices
     dn_label_flip: float = 0.2                       # probability of a flipped label (DN-DETR 0.2)
     query_pos: str = "mlp"                           # positional query from the reference: mlp (raw) | sine
-    mask_aux: bool = False                           # instance-mask auxiliary, training only (mask_head.py)
-    pv_seg: bool = False                             # camera-view segmentation, training only (pv_seg.py)
+    mask_aux: bool = False                           # instance-mask auxiliary, training only
+    pv_seg: bool = False                             # camera-view segmentation, training only
     # heads
     use_slice: bool = True                           # slice head branch (Table 5 "+ Slice Branch")
     seg_dim: int = 128                               # seg head hidden channels
@@ -137,12 +134,8 @@ class FrameOutput:
     seg: Tensor           # (B, 3, Hs, Ws) BEV segmentation logits (auxiliary loss)
     router: list[RouterOutput]   # one per decoder layer; empty when experts are off
     bev: Tensor           # (B, C, bev_h, bev_w) fused BEV
-    dn: list[dict] | None = None  # training with denoising only: per layer, "logits" (B, G*E, 3) and
-                          # "points" (B, G*E, 20, 2) of the denoising queries (denoising.py)
-    masks: list[Tensor] | None = None  # training with mask_aux only: per layer (B, Q, bev_h, bev_w)
-                          # instance-mask logits (mask_head.py)
-    pv_seg: Tensor | None = None  # training with pv_seg only: (B, N, 3, h, w) logits on the FPN's
-                          # finest level (pv_seg.py)
+    levers: dict = field(default_factory=dict)   # what switched-on levers add in training (levers/:
+                          # "dn", "masks", "pv_seg"); empty with every lever off
 
     def predictions(self, roi, b: int = 0) -> list[dict]:
         """Sample b as the evaluation reads it: prediction dicts by descending score (MapTracker's
@@ -201,24 +194,22 @@ class MapExpert(nn.Module):
                                    cfg.lidar_scale, cfg.lidar_z)
         self.fuser = ConvFuser(cfg.bev_dim) if cfg.modality == "fusion" else None
         self.fusion = make_fusion(cfg.fusion, cfg.bev_dim, cfg.stack_frames, cfg.roi)
-        self.decoder = SparseExpertDecoder(cfg)
+        self.decoder = SparseExpertDecoder(cfg, **levers.decoder_options(cfg))
         self.slice_head = (SliceHead(cfg.dec_dim, cfg.num_points, cfg.num_classes, (cfg.bev_h, cfg.bev_w))
                            if cfg.use_slice else None)
         self.seg_head = SegHead(cfg.bev_dim, cfg.seg_dim, cfg.num_classes, cfg.seg_shape)
-        # the training-only aids are built last, so the rest initialises as without them
-        self.denoising = Denoising(cfg) if cfg.dn_groups else None
-        self.mask_head = MaskHead(cfg.bev_dim, cfg.dec_dim) if cfg.mask_aux else None
-        self.pv_head = PVSegHead(cfg.bev_dim, cfg.num_classes) if cfg.pv_seg else None
+        for name, module in levers.modules(cfg).items():    # the switched-on levers (levers/), built last,
+            self.add_module(name, module)                  # so the rest initialises as without them
 
     def forward(self, images: Tensor, ego2img: Tensor, ego2global: Tensor, scenes: list[str],
                 state: State | None = None, bev_truth: Tensor | None = None,
-                dn_targets: DNTargets | None = None, lidar: tuple[Tensor, Tensor] | None = None, *,
+                lever_targets=None, lidar: tuple[Tensor, Tensor] | None = None, *,
                 vector: bool = True, backbone_grad: bool = True, tracks: bool = True
                 ) -> tuple[FrameOutput, State]:
         """images (B, N, 3, H, W) in [0, 1]; ego2img (B, N, 4, 4); ego2global (B, 4, 4) float64;
         scenes: B scene names; state: the previous frame's State or None (first frame);
         bev_truth (B, 3, Hs, Ws): the ground-truth raster, only with bev_source="oracle";
-        dn_targets: the frame's ground truth, read only in training with dn_groups > 0;
+        lever_targets: the frame's ground truth for the switched-on levers (levers.targets), or None;
         lidar: the sweeps, points (B, P, 4) x, y, z, intensity and mask (B, P) True for real
         points (data.stack_sweeps), only with modality lidar or fusion.
         The training stages (train.py) switch parts off: vector=False runs the BEV path alone (no
@@ -232,7 +223,7 @@ class MapExpert(nn.Module):
         same = [False] * B if state is None else [s == p for s, p in zip(scenes, state.scenes, strict=True)]
         keep = torch.tensor(same, dtype=torch.bool, device=dev)          # (B,) same scene as the state
 
-        prev = prev_valid = prev2curr = track_in = memory = None
+        prev = prev_valid = prev2curr = track_in = memory = feats = None
         next_id = torch.zeros(B, dtype=torch.long, device=dev)
         if state is not None:
             prev2curr = relative_pose(state.ego2global, ego2global)       # (B, 4, 4)
@@ -256,13 +247,11 @@ class MapExpert(nn.Module):
             bev = lidar_bev if self.fuser is None else self.fuser(bev, lidar_bev)
         bev, memory = self.fusion(bev, ego2global, memory)               # C_t
         seg = self.seg_head(bev)
-        pv = None                       # camera-view segmentation: part of the BEV path (pv_seg.py)
-        if self.training and self.pv_head is not None:
-            pv = self.pv_head(feats[0], B)                               # the FPN's finest level
+        extra = levers.bev_outputs(self, feats, B)                      # of the BEV path's levers
         if not vector:                  # MapTracker's BEV pretraining: no vector path at all
             none = torch.zeros(B, 0, dtype=torch.long, device=dev)
             out = FrameOutput(layers=[], slice=None, query_mask=none.bool(), prev_index=none, track_ids=none,
-                              seg=seg, router=[], bev=bev, pv_seg=pv)
+                              seg=seg, router=[], bev=bev, levers=extra)
             return out, State(list(scenes), ego2global, bev.detach(), memory, None, next_id)
         if track_in is not None and self.training:     # MapTracker's training noise on the track pose
             prev2curr = noisy_pose(prev2curr, self.cfg.track_noise_yaw, self.cfg.track_noise_xy)
@@ -271,36 +260,19 @@ class MapExpert(nn.Module):
         with torch.autocast(dev.type, enabled=False):
             wide = self.decoder.input_proj.weight.dtype                  # float32, or float64 in tests
             bev32, seg32 = bev.to(wide), seg.to(wide)
-            score = cell_scores(seg32, bev.shape[-2:]) if self.cfg.query_select else None
-            q = self.decoder.queries(B, track_in, prev2curr, score)      # TQ(t)
-            dn = self.denoising is not None and self.training and dn_targets is not None
-            layers, routers, hidden, value = self.decoder(self.denoising(q, dn_targets) if dn else q, bev32)
-            dn_layers = None    # the denoising queries leave here: never evaluated, propagated or balanced
-            if dn:
-                layers, dn_layers, routers, hidden = split_denoising(layers, routers, hidden, q.mask.shape[1])
+            fresh_ref = levers.fresh_references(self, seg32, bev.shape[-2:])
+            q = self.decoder.queries(B, track_in, prev2curr, fresh_ref)  # TQ(t)
+            layers, routers, hidden, value = self.decoder(levers.queries(self, q, lever_targets), bev32)
+            layers, routers, hidden, added = levers.decoded(self, q.mask.shape[1], layers, routers, hidden,
+                                                            bev32)
             last = layers[-1]
             slice_out = (self.slice_head(hidden, last["points"].detach(), value, q.mask)
                          if self.slice_head is not None else None)
-            masks = None                 # the auxiliary head of training (mask_head.py)
-            if self.training and self.mask_head is not None:
-                masks = self.mask_head([d["embed"] for d in layers], bev32)
 
         track_out, track_ids, next_id = self._propagate(last, hidden, q, next_id)
         out = FrameOutput(layers=layers, slice=slice_out, query_mask=q.mask, prev_index=q.prev_index,
-                          track_ids=track_ids, seg=seg, router=routers, bev=bev, dn=dn_layers,
-                          masks=masks, pv_seg=pv)
+                          track_ids=track_ids, seg=seg, router=routers, bev=bev, levers=extra | added)
         return out, State(list(scenes), ego2global, bev.detach(), memory, track_out, next_id)
-
-    def upcycle(self, noise_std: float = 0.0, router_std: float = ROUTER_STD) -> dict:
-        """Sparse upcycling in place (experts.upcycled; train.upcycle_share schedules it): every
-        decoder layer's dense FFN becomes num_experts noisy copies and a fresh router; cfg.use_experts
-        is True from then on. Returns {new expert parameter: the dense parameter it copies}."""
-        if self.cfg.use_experts:
-            raise ValueError("MapExpert.upcycle: the decoder is already sparse (ModelConfig.use_experts)")
-        c = self.cfg
-        sources = self.decoder.upcycle(c.num_experts, c.top_k, c.jitter_std, noise_std, router_std)
-        self.cfg = dataclasses.replace(c, use_experts=True)
-        return sources
 
     def _propagate(self, last: dict, hidden: Tensor, q: Queries,
                    next_id: Tensor) -> tuple[Tracks, Tensor, Tensor]:
@@ -337,9 +309,9 @@ class MapExpert(nn.Module):
         `backbone` and `seg_decoder`), and "vector", what reads it (queries, decoder, heads)."""
         bev = [getattr(self, n) for n in ("truth_bev", "backbone", "encoder", "lidar", "fuser")
                if getattr(self, n, None) is not None]
-        vector = [m for m in (self.decoder, self.slice_head, self.denoising, self.mask_head) if m is not None]
-        return {"bev": [*bev, self.fusion, self.seg_head, *([self.pv_head] if self.pv_head else [])],
-                "vector": vector}
+        extra = levers.path_modules(self)
+        return {"bev": [*bev, self.fusion, self.seg_head, *extra["bev"]],
+                "vector": [m for m in (self.decoder, self.slice_head) if m is not None] + extra["vector"]}
 
     def freeze(self, path: str | None) -> None:
         """Freeze one path ("bev" or "vector"): its parameters get no gradient and its BatchNorm
@@ -398,8 +370,7 @@ def check_config(cfg: ModelConfig) -> None:
                  "lidar_dim", "lidar_scale"):
         v = getattr(cfg, name)
         need(isinstance(v, int) and v >= 1, f"{name} must be an integer >= 1, got {v!r}")
-    for name in ("encoder_layers", "max_tracks", "jitter_std", "dn_groups", "dn_shift_noise",
-                 "dn_point_noise", "track_noise_yaw", "track_noise_xy"):
+    for name in ("encoder_layers", "max_tracks", "jitter_std", "track_noise_yaw", "track_noise_xy"):
         need(getattr(cfg, name) >= 0, f"{name} must be >= 0, got {getattr(cfg, name)}")
     need(cfg.num_points >= 2, f"num_points must be >= 2, got {cfg.num_points}")
     for name in ("roi", "image_size", "seg_shape", "pillar_z", "lidar_z"):
@@ -424,7 +395,4 @@ def check_config(cfg: ModelConfig) -> None:
     need(cfg.bev_dim % cfg.encoder_heads == 0 and cfg.dec_dim % cfg.dec_heads == 0,
          "bev_dim must be divisible by encoder_heads, dec_dim by dec_heads")
     need(0 <= cfg.track_score_thr <= 1, f"track_score_thr must be in [0, 1], got {cfg.track_score_thr}")
-    need(0 <= cfg.dn_label_flip <= 1, f"dn_label_flip must be in [0, 1], got {cfg.dn_label_flip}")
-    need(cfg.query_pos in QUERY_POS, f"query_pos must be one of {QUERY_POS}, got {cfg.query_pos!r}")
-    need(not cfg.pv_seg or (cfg.modality != "lidar" and cfg.bev_source == "cameras"),
-         "pv_seg needs the camera images (modality camera or fusion)")
+    levers.check(cfg, need)                              # the levers' settings

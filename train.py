@@ -44,10 +44,11 @@ import torch.distributed as dist
 from torch import Tensor, nn
 
 import eval as ev
+import levers
 from config import PRESETS, RunConfig, Stage, make_config, print_config
 from datasets import DATA_SOURCES, make_dataset
 from figures import plot_curves
-from losses import PARTS, LossConfig, dn_targets, follow_ids, frame_loss, frame_targets
+from losses import PARTS, LossConfig, follow_ids, frame_loss, frame_targets
 from mapexpert import MapExpert
 from training.checkpoint import check_out_dir, load_checkpoint, stage_of
 from training.distributed import all_max, all_sum, init_distributed, wrap
@@ -58,7 +59,7 @@ from training.run import Run, build_run, save
 from training.schedule import Budget, refit
 from training.signals import Interrupt, StopSignals, stop_signal
 from training.stages import start_stage, upcycle, upcycle_due
-from training.weights import without_trained_stages
+from training.weights import init_from
 
 # --------------------------------------------------------------------------- the clip
 
@@ -87,10 +88,10 @@ def clip_loss(model: MapExpert, batch, num_pos: Tensor, loss_cfg: LossConfig, st
     for t in range(T):
         tg = frame_targets(batch, t, model.cfg.roi)
         truth = batch.gt_seg[:, t] if model.cfg.bev_source == "oracle" else None
-        dn = dn_targets(tg) if model.cfg.dn_groups else None          # denoising's inputs
+        extra = levers.targets(tg, model.cfg)                         # what switched-on levers read
         with torch.autocast(batch.images.device.type, dtype=AMP[amp], enabled=amp != "none"):
             out, state = model(batch.images[:, t], batch.ego2img[:, t], batch.ego2global[:, t],
-                               batch.scenes, state, truth, dn, batch.sweeps(t), vector=stage.vector,
+                               batch.scenes, state, truth, extra, batch.sweeps(t), vector=stage.vector,
                                backbone_grad=t in grads, tracks=tracks)
         out = tree_map(lambda x: x.float() if x.is_floating_point() else x, out)
         follow = follow_ids(out.prev_index, out.query_mask, assigned)
@@ -366,11 +367,8 @@ def main(argv=None, clock=time.perf_counter) -> dict | None:
     p.add_argument("--resume", default=None, metavar="CKPT",
                    help="continue exactly from a checkpoint (bit for bit with the same --threads)")
     p.add_argument("--init", default=None, metavar="WEIGHTS",
-                   help="start a new run from trained weights (a weights file such as "
-                        "checkpoints/toy_bev.pt, or a checkpoint's weights): its parts take the file's "
-                        "tensors, the rest starts fresh; the optimiser, schedule and data order are new; a "
-                        "stage that would train only the BEV path is skipped when the file brings it "
-                        "(training/weights.py)")
+                   help="a new run from trained weights (checkpoints/toy_bev.pt, or a checkpoint's): the "
+                        "file's parts, the rest fresh; a stage training only a BEV path it brings is skipped")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"),
                    help="default: auto (CUDA when there is one)")
     p.add_argument("--threads", type=int, default=None,
@@ -411,13 +409,8 @@ def _run(args, clock) -> dict | None:
             cfg.train.total_steps = load_checkpoint(args.resume)["config"].train.total_steps
         elif not args.resume and not explicit_total and args.steps:
             cfg.train.total_steps = args.steps      # a fresh --steps N run: its stages share N steps
-    if args.init:
-        if args.resume:
-            raise ValueError("--init starts a new run from weights, --resume continues one: give one of them")
-        cfg.train.init = args.init
-        cfg, skipped = without_trained_stages(cfg, args.init)
-        if skipped:
-            print(f"--init {args.init}: the BEV path comes trained, so stage(s) {skipped} are skipped")
+    if args.init:                                   # a new run from trained weights (training/weights.py)
+        cfg = init_from(cfg, args.init, args.resume)
     if args.print_config:
         print_config(cfg or load_checkpoint(args.resume)["config"])
         return None

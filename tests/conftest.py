@@ -42,6 +42,16 @@ def seg_dist(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
     return np.linalg.norm(p[:, None] - (a[None] + t[..., None] * ab[None]), axis=-1).min(1)
 
 
+# --------------------------------------------------------------------------- the experts
+
+
+def swiglu_ref(x, expert):
+    """An expert's w2(silu(x w1) * (x w3)) from its raw weights (w13 holds w1 over w3) (test_experts,
+    test_upcycling)."""
+    w1, w3 = expert.w13.weight.chunk(2, dim=0)
+    return (torch.nn.functional.silu(x @ w1.T) * (x @ w3.T)) @ expert.w2.weight.T
+
+
 # --------------------------------------------------------------------------- the model on the tiny toy world
 
 TINY_IMAGES = dict(image_size=(32, 56))      # the toy model on the toy world's "tiny" images

@@ -1,4 +1,4 @@
-"""Tests of denoising training (denoising.py): the attention mask written out by hand, matched
+"""Tests of denoising training (levers/denoising.py): the attention mask written out by hand, matched
 queries that never see the denoising queries (perturbation), and a model that equals the one
 without denoising outside training.
 """
@@ -9,7 +9,7 @@ import torch
 from conftest import small_model
 
 import data
-from denoising import DNTargets, attention_mask
+from levers.denoising import DNTargets, attention_mask
 
 torch.set_num_threads(1)
 
@@ -72,7 +72,7 @@ def test_denoising_is_training_only_and_never_evaluated_or_propagated(clip):
     """dn_groups=2 adds one parameter (the label embedding, built last, so the rest initialises as
     without it): in eval mode, or without targets, the model equals the dn_groups=0 model bit for
     bit. In training with targets the outputs keep their shapes, the denoising predictions come
-    apart in FrameOutput.dn, tracks come from the matched queries only, and the matched outputs
+    apart in FrameOutput.levers["dn"], tracks come from the matched queries only, and the matched outputs
     equal those of the model without denoising (up to float rounding of the longer attention)."""
     off, on = small_model(jitter_std=0.0, track_score_thr=0.0), small_model(jitter_std=0.0, dn_groups=2,
                                                                               track_score_thr=0.0)
@@ -86,14 +86,15 @@ def test_denoising_is_training_only_and_never_evaluated_or_propagated(clip):
         for mode, targets in (("eval", dn), ("train", None)):
             off.train(mode == "train"), on.train(mode == "train")
             want, _ = off(im, e2i, pose, clip.scenes)
-            got, _ = on(im, e2i, pose, clip.scenes, dn_targets=targets)
-            assert got.dn is None
+            got, _ = on(im, e2i, pose, clip.scenes, lever_targets=targets)
+            assert got.levers == {}
             for lw, lg in zip(want.layers, got.layers, strict=True):
                 assert torch.equal(lw["points"], lg["points"]) and torch.equal(lw["logits"], lg["logits"])
         want, s_want = off(im, e2i, pose, clip.scenes)
-        got, s_got = on(im, e2i, pose, clip.scenes, dn_targets=dn)
+        got, s_got = on(im, e2i, pose, clip.scenes, lever_targets=dn)
     M = off.cfg.max_tracks + off.cfg.num_queries
-    assert len(got.dn) == len(got.layers) and got.dn[0]["points"].shape == (2, 2 * E, 20, 2)
+    dn_layers = got.levers["dn"]
+    assert len(dn_layers) == len(got.layers) and dn_layers[0]["points"].shape == (2, 2 * E, 20, 2)
     for lw, lg in zip(want.layers, got.layers, strict=True):
         assert lg["points"].shape == lw["points"].shape == (2, M, 20, 2)
         torch.testing.assert_close(lg["points"], lw["points"], rtol=0, atol=1e-5)

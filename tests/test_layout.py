@@ -8,12 +8,13 @@ import functools
 import os
 import re
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-PACKAGES = ("datasets", "training", "evaluation", "tools")
+PACKAGES = ("datasets", "training", "evaluation", "tools", "levers")
 TOP_LEVEL_LINES, PACKAGE_LINES = 460, 660   # the conventions' ~420 and ~600, with a tenth of slack
 
 
@@ -143,6 +144,29 @@ def test_the_back_arrow_checker_reports_pairs_and_unit_cycles(tmp_path):
                                        "unit cycle: a -> pkg -> b -> a"]
 
 
+def lever_back_doors(edges: dict[str, set[str]]) -> list[str]:
+    """Imports of a lever module by name from outside levers/: levers/__init__.py is their one seam
+    (`import levers`, `from levers import x`), so the paper's modules read the paper alone."""
+    return [f"{m} imports {n}" for m, targets in sorted(edges.items()) if m.split(".")[0] != "levers"
+            for n in sorted(targets) if n.startswith("levers.")]
+
+
+def test_the_levers_are_reached_through_their_seam_alone():
+    edges = repo_edges()
+    assert {"levers", "levers.denoising", "levers.mask_head", "levers.pv_seg"} <= set(edges)
+    assert {"levers"} <= edges["mapexpert"] and {"levers"} <= edges["losses"]
+    assert lever_back_doors(edges) == []
+
+
+def test_the_seam_checker_finds_a_back_door(tmp_path):
+    files = {"levers/__init__.py": "from levers.dn import x\n", "levers/dn.py": "x = 1\n",
+             "model.py": "import levers\nfrom levers import x\n", "loss.py": "from levers.dn import x\n"}
+    for name, text in files.items():
+        (tmp_path / name).parent.mkdir(exist_ok=True)
+        (tmp_path / name).write_text(text)
+    assert lever_back_doors(import_edges(project_modules(tmp_path))) == ["loss imports levers.dn"]
+
+
 def test_no_test_file_imports_another():
     """Shared test helpers live in tests/conftest.py; the project imports no test code."""
     tests = {p.stem for p in (REPO / "tests").glob("test_*.py")} | {"conftest"}
@@ -161,13 +185,22 @@ def test_files_stay_under_the_line_limits():
     assert long == []
 
 
-def test_the_package_installs_every_module():
-    """pyproject.toml's setuptools lists (pip install -e .) name every top-level module and package."""
-    tomllib = pytest.importorskip("tomllib")                               # Python >= 3.11
-    listed = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
-    modules = {m for m in project_modules() if "." not in m}
-    assert set(listed["py-modules"]) | set(listed["packages"]) == modules
-    assert set(listed["packages"]) == set(PACKAGES)
+@pytest.mark.slow
+def test_an_editable_install_runs_from_the_root_and_shadows_nothing(tmp_path):
+    """The README's install: in a fresh virtual environment `pip install -e .` installs the project's
+    metadata and no module (pyproject.toml), so `python -c "import ..."` finds the flat modules from
+    the repository's root and nothing of them elsewhere, where `config` or `eval` would shadow."""
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], check=True)
+    python = str(venv / "bin" / "python")
+    subprocess.run([python, "-m", "pip", "install", "-q", "--no-deps", "-e", str(REPO)], check=True,
+                   capture_output=True)
+    here = subprocess.run([python, "-c", "import mapexpert, train, levers; print(mapexpert.__file__)"],
+                          cwd=REPO, capture_output=True, text=True)
+    assert here.returncode == 0 and Path(here.stdout.strip()) == REPO / "mapexpert.py", here.stderr
+    away = subprocess.run([python, "-c", "import importlib.metadata as m; print(m.version('mapexpert'));"
+                           "import config"], cwd=tmp_path, capture_output=True, text=True)
+    assert away.stdout.strip() == "0.1.0" and "No module named 'config'" in away.stderr
 
 
 # --------------------------------------------------------------------------- the text

@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 import torch
 
+import levers
 import losses
+from config import model_config
 from losses import BACKGROUND, FRESH, LossConfig
 
 torch.set_num_threads(1)
@@ -339,7 +341,8 @@ def test_denoising_loss_is_each_querys_loss_against_its_own_element_averaged_ove
     """Two samples, E = 2 element slots (sample 1's second is padding), G = 2 groups, 2 layers:
     query g * E + e is supervised by element e of its sample, without matching, even when a closer
     element exists; padding queries count nowhere. Written out with the focal and smooth-L1 oracles,
-    then frame_loss adds exactly these into its cls and reg parts."""
+    then frame_loss adds exactly these into its cls and reg parts; levers.targets hands the model
+    each element's own ordering."""
     import dataclasses
 
     from mapexpert import FrameOutput
@@ -365,11 +368,9 @@ def test_denoising_loss_is_each_querys_loss_against_its_own_element_averaged_ove
                 continue
             want_cls += sum(focal_oracle(logits[b, k, c], float(c == labels[b, e])) for c in range(3)) / G
             want_reg += oracle_reg(points[b, k], gts[b, e], closed[b, e], cfg.reg_beta) / G
-    cls, reg = losses.dn_loss(layers, tg, num_pos, cfg)
-    assert cls.item() == pytest.approx(want_cls / num_pos, rel=1e-10)
-    assert reg.item() == pytest.approx(want_reg / num_pos, rel=1e-10)
-    assert losses.dn_targets(tg).points.tolist() == tg.perms[:, :, 0].tolist()
-    torch.testing.assert_close(losses.dn_targets(tg).points, torch.tensor(gts), rtol=0, atol=0)
+    dn = levers.targets(tg, model_config("toy", dn_groups=G))
+    torch.testing.assert_close(dn.points, torch.tensor(gts), rtol=0, atol=0)
+    assert levers.targets(tg, model_config("toy")) is None
 
     matched = {"logits": torch.tensor(rng.normal(0, 1, (2, 3, 3))),
                "points": torch.tensor(rng.uniform(0, 1, (2, 3, 20, 2)))}
@@ -379,7 +380,7 @@ def test_denoising_loss_is_each_querys_loss_against_its_own_element_averaged_ove
     follow = torch.full((2, 3), FRESH)
     n = torch.tensor(num_pos)
     _, without, _ = losses.frame_loss(out, tg, follow, n, cfg)
-    _, with_dn, _ = losses.frame_loss(dataclasses.replace(out, dn=layers), tg, follow, n, cfg)
+    _, with_dn, _ = losses.frame_loss(dataclasses.replace(out, levers={"dn": layers}), tg, follow, n, cfg)
     added = [cfg.cls_weight * want_cls / num_pos, cfg.reg_weight * want_reg / num_pos, 0, 0, 0, 0, 0]
     np.testing.assert_allclose((with_dn - without).numpy(), added, rtol=1e-9, atol=1e-12)
 

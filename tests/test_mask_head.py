@@ -1,4 +1,4 @@
-"""Tests of mask_head.py (the instance-mask auxiliary, model.mask_aux) against oracles written here:
+"""Tests of levers/mask_head.py (the instance-mask auxiliary, model.mask_aux) against oracles written here:
 the logits summed out by hand, rasters of a hand polyline and a hand ring drawn cell by cell on
 paper (and data.rasterize for the polyline), BCE and dice with math.log, and the model with the
 switch off."""
@@ -15,9 +15,9 @@ import data
 import losses
 from config import toy_config
 from datasets import toy_world
+from levers.mask_head import MaskHead, element_rasters, mask_logits, mask_loss
 from losses import LossConfig
 from mapexpert import FrameOutput
-from mask_head import MaskHead, element_rasters, mask_logits, mask_loss
 
 torch.set_num_threads(1)
 ROI, HW = (10.0, 6.0), (6, 10)     # 1 m cells: centres x = -4.5 .. 4.5 (columns), y = 2.5 .. -2.5 (rows)
@@ -177,10 +177,10 @@ def test_frame_loss_adds_the_weighted_mask_term_on_each_layers_matching():
     out = FrameOutput(layers=layers, slice=None, query_mask=torch.ones(1, 2, dtype=torch.bool),
                       prev_index=torch.full((1, 2), -1), track_ids=torch.full((1, 2), -1),
                       seg=torch.zeros(1, 3, 2, 2, dtype=torch.float64), router=[], bev=torch.zeros(1),
-                      masks=masks)
+                      levers={"masks": masks})
     follow = torch.full((1, 2), losses.FRESH)
     _, parts, _ = losses.frame_loss(out, tg, follow, torch.tensor(2.0), cfg)
-    _, without, _ = losses.frame_loss(dataclasses.replace(out, masks=None), tg, follow, torch.tensor(2.0),
+    _, without, _ = losses.frame_loss(dataclasses.replace(out, levers={}), tg, follow, torch.tensor(2.0),
                                       cfg)
     target = data.rasterize([data.MapElement(1, xy, False, 7)], ROI, HW)[1]
     terms = [bce_dice_by_hand(masks[layer][0, layer].numpy(), target) for layer in (0, 1)]
@@ -208,14 +208,14 @@ def test_the_switch_adds_a_head_and_changes_nothing_else(clip):
     on, out_on, added = with_and_without("mask_aux", clip, image_size=(32, 56))
     assert added and all(n.startswith("mask_head.") for n in added)
     cfg = on.cfg
-    assert [tuple(m.shape) for m in out_on.masks] == [(2, cfg.max_tracks + cfg.num_queries,
+    assert [tuple(m.shape) for m in out_on.levers["masks"]] == [(2, cfg.max_tracks + cfg.num_queries,
                                                        cfg.bev_h, cfg.bev_w)] * cfg.decoder_layers
-    out_on.masks[0].square().mean().backward()
+    out_on.levers["masks"][0].square().mean().backward()
     assert on.decoder.layers[0].self_attn.in_proj_weight.grad.abs().sum() > 0
     assert on.mask_head.cells.weight.grad.abs().sum() > 0
     on.eval()
     with torch.no_grad():
-        assert on(clip.images[:, 0], clip.ego2img[:, 0], clip.ego2global[:, 0], clip.scenes)[0].masks is None
+        assert on(clip.images[:, 0], clip.ego2img[:, 0], clip.ego2global[:, 0], clip.scenes)[0].levers == {}
 
 
 @pytest.mark.slow

@@ -1,5 +1,5 @@
-"""Tests of pv_seg.py (perspective-view segmentation, model.pv_seg) against oracles that do not use
-its projection: the toy renderer's own rays (the ground point each pixel shows), a pinhole camera
+"""Tests of levers/pv_seg.py (perspective-view segmentation, model.pv_seg) against oracles that do not
+use its projection: the toy renderer's own rays (the ground point each pixel shows), a pinhole camera
 written here in numpy from K and cam2ego, BCE and dice with math.log, and the model with the
 switch off."""
 import dataclasses
@@ -15,9 +15,9 @@ import data
 import losses
 from config import model_config, toy_config
 from datasets import toy_world
+from levers.pv_seg import NEAR, element_pixels, pv_seg_loss, pv_targets
 from losses import LossConfig
 from mapexpert import FrameOutput
-from pv_seg import NEAR, element_pixels, pv_seg_loss, pv_targets
 
 torch.set_num_threads(1)
 ROI, IMAGE = (60.0, 30.0), (32, 56)
@@ -156,11 +156,12 @@ def test_the_loss_and_its_part_in_frame_loss_are_bce_plus_dice_by_hand(clip):
     out = FrameOutput(layers=[{"logits": torch.zeros(2, Q, 3), "points": torch.full((2, Q, 20, 2), 0.5)}],
                       slice=None, query_mask=torch.ones(2, Q, dtype=torch.bool),
                       prev_index=torch.full((2, Q), -1), track_ids=torch.full((2, Q), -1),
-                      seg=torch.zeros(tg.seg.shape), router=[], bev=torch.zeros(1), pv_seg=logits.float())
+                      seg=torch.zeros(tg.seg.shape), router=[], bev=torch.zeros(1),
+                      levers={"pv_seg": logits.float()})
     follow = torch.full((2, Q), losses.FRESH)
     one = torch.tensor(1.0)
     _, parts, _ = losses.frame_loss(out, tg, follow, one, cfg)
-    _, without, _ = losses.frame_loss(dataclasses.replace(out, pv_seg=None), tg, follow, one, cfg)
+    _, without, _ = losses.frame_loss(dataclasses.replace(out, levers={}), tg, follow, one, cfg)
     k = losses.PARTS.index("pv_seg")
     assert parts[k].item() == pytest.approx(cfg.pv_seg_weight * bce + cfg.pv_dice_weight * dice, rel=1e-5)
     assert without[k] == 0 and torch.equal(torch.cat([parts[:k], parts[k + 1:]]),
@@ -178,16 +179,16 @@ def test_the_switch_adds_a_head_on_the_finest_fpn_level_and_changes_nothing_else
     on, out_on, added = with_and_without("pv_seg", clip, image_size=IMAGE)
     assert added == ["pv_head.out.bias", "pv_head.out.weight"]
     stride = on.backbone.strides[0]                                                 # the finest level: 8
-    assert tuple(out_on.pv_seg.shape) == (2, 6, 3, IMAGE[0] // stride, IMAGE[1] // stride)
+    assert tuple(out_on.levers["pv_seg"].shape) == (2, 6, 3, IMAGE[0] // stride, IMAGE[1] // stride)
     bev_only = on(clip.images[:, 0], clip.ego2img[:, 0], clip.ego2global[:, 0], clip.scenes, vector=False)[0]
-    assert bev_only.layers == [] and torch.equal(bev_only.pv_seg, out_on.pv_seg)
+    assert bev_only.layers == [] and torch.equal(bev_only.levers["pv_seg"], out_on.levers["pv_seg"])
     assert any(m is on.pv_head for m in on.paths()["bev"])
-    bev_only.pv_seg.mean().backward()
+    bev_only.levers["pv_seg"].mean().backward()
     assert next(on.backbone.parameters()).grad.abs().sum() > 0                     # the ResNet's stem
     assert on.pv_head.out.weight.grad.abs().sum() > 0
     on.eval()
     with torch.no_grad():
-        assert on(clip.images[:, 0], clip.ego2img[:, 0], clip.ego2global[:, 0], clip.scenes)[0].pv_seg is None
+        assert on(clip.images[:, 0], clip.ego2img[:, 0], clip.ego2global[:, 0], clip.scenes)[0].levers == {}
     with pytest.raises(ValueError, match="pv_seg needs the camera images"):
         model_config("toy", pv_seg=True, modality="lidar")
 

@@ -9,6 +9,7 @@ import dataclasses
 
 import torch
 
+import levers
 from config import Stage
 from mapexpert import MapExpert
 from training.data_order import stage_loader
@@ -66,11 +67,11 @@ def upcycle_due(run: Run) -> bool:
 
 
 def upcycle(run: Run, k: int) -> None:
-    """Sparse upcycling (train.upcycle_share, experts.upcycled), in stage k: every dense FFN becomes
+    """Sparse upcycling (train.upcycle_share, levers/upcycling.py), in stage k: every dense FFN becomes
     experts that copy it; the stage's optimizer is rebuilt over the new parameters, each copy
     starting from its dense parameter's AdamW state (the routers afresh), the schedule where it was."""
     old, schedule = run.optimizer, run.scheduler.state_dict()
-    sources = run.model.upcycle(run.cfg.train.upcycle_noise)
+    sources = levers.upcycle(run.model, run.cfg.train.upcycle_noise)
     run.cfg = dataclasses.replace(run.cfg, model=run.model.cfg)      # checkpoints say use_experts=True
     start_stage(run, k)                                              # the caller wraps the model again
     run.scheduler.load_state_dict(schedule)

@@ -83,3 +83,15 @@ def without_trained_stages(cfg: RunConfig, path) -> tuple[RunConfig, list[str]]:
     while trained and k < len(cfg.stages) - 1 and not cfg.stages[k].vector:
         k += 1
     return dataclasses.replace(cfg, stages=cfg.stages[k:]), [s.name for s in cfg.stages[:k]]
+
+
+def init_from(cfg: RunConfig, path, resume) -> RunConfig:
+    """train.py --init PATH: the run's configuration records the file and drops the stages its BEV
+    path makes needless (said on the console). ValueError with --resume (which brings its own)."""
+    if resume:
+        raise ValueError("--init starts a new run from weights, --resume continues one: give one of them")
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, init=str(path)))
+    cfg, skipped = without_trained_stages(cfg, path)
+    if skipped:
+        print(f"--init {path}: the BEV path comes trained, so stage(s) {skipped} are skipped")
+    return cfg

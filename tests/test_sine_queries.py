@@ -1,4 +1,4 @@
-"""Tests of the geometry-conditioned queries (decoder.py, model.query_pos): the sine embedding
+"""Tests of the sine positional queries (levers/sine_queries.py, model.query_pos): the sine embedding
 against its formula written out with math.sin / math.cos, the positional query that reaches the
 layers, and the inverse-sigmoid refinement from the detached reference of the layer before,
 against sigmoid / logit by hand."""
@@ -10,8 +10,10 @@ import pytest
 import torch
 from conftest import cli
 
+import levers
 from config import model_config
-from decoder import SparseExpertDecoder, sine_embed
+from decoder import SparseExpertDecoder
+from levers.sine_queries import sine_embed
 
 torch.set_num_threads(1)
 
@@ -43,7 +45,8 @@ def test_sine_embedding_against_the_hand_formula():
 
 def decoder_of(query_pos: str, **kw) -> SparseExpertDecoder:
     torch.manual_seed(0)
-    return SparseExpertDecoder(model_config("toy", query_pos=query_pos, **kw)).double().eval()
+    cfg = model_config("toy", query_pos=query_pos, **kw)
+    return SparseExpertDecoder(cfg, **levers.decoder_options(cfg)).double().eval()
 
 
 @pytest.mark.parametrize("query_pos", ["mlp", "sine"])

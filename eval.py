@@ -43,8 +43,9 @@ Choices where the reference leaves room (documented here once):
 
 Speed: `nearest_gt_dense` is step 3 by definition; `chamfer_ap` uses its fast path
 chamfer_search.nearest_gt, which returns the same (tested; `python -m tools.bench_eval` times it).
-`evaluate` runs a model over the validation scenes and scores it (evaluation/diagnostics.py: what else it
-records and probes); `evaluate_checkpoint` and the command line do that for a train.py checkpoint.
+`evaluate` scores a model over the validation scenes (evaluation/inference.py runs it,
+evaluation/diagnostics.py says what else it records and probes); `evaluate_checkpoint` and the
+command line do that for a train.py checkpoint or a weights file.
 """
 from __future__ import annotations
 
@@ -58,19 +59,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from data import CLASSES, clip_elements, ego2img, rasterize, resample_ragged, stack_sweeps, traced
+from data import CLASSES, resample_ragged, traced
 from datasets import make_dataset
 from evaluation import chamfer_search, consistency
-from evaluation.diagnostics import (
-    RunRecord,
-    add_probe_arguments,
-    apply_probes,
-    check_probes,
-    report,
-    scene_piece,
-)
+from evaluation.diagnostics import add_probe_arguments, apply_probes, check_probes, report
+from evaluation.inference import run_scenes
 from evaluation.scene_maps import build_scene_maps, write_scene_maps
-from evaluation.segmentation import SegmentationIoU
 from training.checkpoint import load_model
 
 INTERP_NUM = 200         # points per polyline in the Chamfer distance (StreamMapNet INTERP_NUM)
@@ -282,7 +276,7 @@ def chamfer_ap(preds: list[list[dict]], gts: list[list], thresholds=THRESHOLDS["
 
 
 # ---------------------------------------------------------------------------------------------
-# 4. Running a model over the validation scenes
+# 4. A model over the validation scenes, scored
 # ---------------------------------------------------------------------------------------------
 
 def default_thresholds(roi) -> str:
@@ -296,58 +290,22 @@ def evaluate(model, source, model_cfg, thresholds=None, max_frames: int | None =
              vector: bool = True) -> dict:
     """Run `model` over the scenes of `source` (a data.FrameSource) in order and score it.
 
-    Batch 1; the State is carried from frame to frame and the model resets it at each scene
-    change. Ground truth: frame.elements clipped to model_cfg.roi. thresholds: metres or None
-    (the ROI's standard set); max_frames: stop after that many frames (the last scene cut).
-    Returns chamfer_ap's dict with the consistency keys, "scenes", and what
-    evaluation.diagnostics.RunRecord writes ("seconds", "figures": `num_figures` frames drawn to
-    figures_dir if given, "routing" of Fig. 4). log: progress lines. A model with
-    bev_source="oracle" (the diagnostic) is given each frame's ground-truth raster as well.
-    reset_every: the tracking horizon probe (evaluation/diagnostics.py). keep: a list that gets every
-    frame's (scene, ego2global (4, 4), prediction dicts, ground truth), for evaluation/scene_maps.py.
-    "seg_iou": the segmentation head's IoU per class (evaluation/segmentation.py), always; vector=False
-    (a model whose vector path has not trained yet: MapTracker's BEV pretraining) runs the BEV path
-    alone and scores only that (mAP, cmAP None).
+    The run itself is evaluation/inference.py's (batch 1, the State carried from frame to frame,
+    the ground truth clipped to the ROI; max_frames, reset_every, keep, vector and the figures as
+    there); thresholds: metres or None (the ROI's standard set). Returns chamfer_ap's dict with
+    the consistency keys, "scenes", "seg_iou" (the segmentation head's IoU per class, always),
+    and what evaluation.diagnostics.RunRecord writes ("seconds", "figures", "routing" of Fig. 4).
+    vector=False (a model whose vector path has not trained yet: MapTracker's BEV pretraining)
+    scores the BEV path alone (mAP, cmAP None).
     """
     roi = tuple(model_cfg.roi)
     thresholds = THRESHOLDS[default_thresholds(roi)] if thresholds is None else tuple(thresholds)
-    if reset_every is not None and reset_every < 1:
-        raise ValueError(f"evaluate: reset_every must be >= 1, got {reset_every}")
-    plan = [(name, i) for name, n in source.scenes() for i in range(n)][:max_frames]
-    if not plan:
-        raise ValueError("evaluate: the source has no frames to evaluate")
-    record = RunRecord(len(plan), figures_dir, num_figures, draw_thr, log)
-    device = next(model.parameters()).device
-    model.eval()
-    preds, gts, scenes, state, seg = [], [], [], None, SegmentationIoU(model_cfg.num_classes)
-    with torch.no_grad():
-        for k, (name, i) in enumerate(plan):
-            frame = source.frame(name, i)
-            if frame.images.shape[0] != model_cfg.num_cams or \
-                    tuple(frame.images.shape[-2:]) != tuple(model_cfg.image_size):
-                raise ValueError(f"evaluate: frame {i} of scene {name!r} has images "
-                                 f"{tuple(frame.images.shape)}, the model reads "
-                                 f"{model_cfg.num_cams} x 3 x {tuple(model_cfg.image_size)}")
-            gts.append(clip_elements(frame.elements, roi))
-            raster = rasterize(gts[-1], roi, model_cfg.seg_shape)
-            truth = (torch.from_numpy(raster)[None].to(device)
-                     if model_cfg.bev_source == "oracle" else None)     # the diagnostic's input
-            scenes.append(scene_piece(frame.scene, i, reset_every))
-            sweep = stack_sweeps([frame])                                   # (1, P, 4), (1, P) or None
-            out, state = model(frame.images[None].to(device),
-                               ego2img(frame.intrinsics, frame.cam2ego)[None].float().to(device),
-                               frame.ego2global[None].double().to(device), scenes[-1:], state, truth,
-                               lidar=None if sweep is None else tuple(x.to(device) for x in sweep),
-                               vector=vector)
-            seg.add(out.seg[0], raster)
-            preds.append(out.predictions(roi) if vector else [])
-            if keep is not None:
-                keep.append((frame.scene, frame.ego2global.numpy(), preds[-1], gts[-1]))
-            record.add(k, frame, out, preds[-1], gts[-1])
-    metrics = (chamfer_ap(preds, gts, thresholds, scenes) if vector else
-               {"thresholds": list(thresholds), "mAP": None, "cmAP": None, "num_frames": len(preds)})
-    metrics.update(scenes=len(dict.fromkeys(scenes)), seg_iou=seg.result(), vector=vector)
-    return {**metrics, **record.write(roi)}
+    run = run_scenes(model, source, model_cfg, max_frames, figures_dir, num_figures, draw_thr, log,
+                     reset_every, keep, vector)
+    metrics = (chamfer_ap(run.preds, run.gts, thresholds, run.scenes) if vector else
+               {"thresholds": list(thresholds), "mAP": None, "cmAP": None, "num_frames": len(run.preds)})
+    metrics.update(scenes=len(dict.fromkeys(run.scenes)), seg_iou=run.seg.result(), vector=vector)
+    return {**metrics, **run.record.write(roi)}
 
 
 # ---------------------------------------------------------------------------------------------

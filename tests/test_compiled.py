@@ -39,22 +39,21 @@ def test_a_bad_compile_setting_is_named():
 
 FAULTS = """
 import resource, sys, torch
-sys.path[:0] = [{repo!r}, {tests!r}]
+sys.path.insert(0, {repo!r})
 from training.memory import keep_freed_memory
 if {keep}:
     assert keep_freed_memory()
 torch.set_num_threads(1)
-from conftest import TINY
 from tools.bench_train import Variant, batches
-v = Variant("tiny", TINY, "toy")
+v = Variant("toy", [], "toy")
 data = batches(v, 2)
 num_pos = torch.full((v.clip_len,), 3.0)
-for i in range(2):
-    v.step(data[i], num_pos)
-before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-for i in range(3):
+for i in range(5):
     v.step(data[i % 2], num_pos)
-print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) // 3)
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for i in range(4):
+    v.step(data[i % 2], num_pos)
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 """
 
 
@@ -62,12 +61,12 @@ print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) // 3)
 @pytest.mark.skipif(platform.system() != "Linux" or "libc.so" not in str(ctypes.util.find_library("c")),
                     reason="glibc's mallopt")
 def test_with_the_heap_settings_a_training_step_does_not_fault_its_memory_in_again():
-    """The kernel's count of minor page faults per training step of the tiny model, after two steps:
-    hundreds under glibc's defaults (freed blocks go back to the kernel), almost none once
-    keep_freed_memory keeps them."""
+    """The kernel's count of minor page faults in 4 toy training steps after 5: thousands a step
+    under glibc's defaults (freed blocks go back to the kernel), next to none once keep_freed_memory
+    keeps them in the heap."""
     def faults(keep: bool) -> int:
-        code = FAULTS.format(repo=str(REPO), tests=str(REPO / "tests"), keep=keep)
+        code = FAULTS.format(repo=str(REPO), keep=keep)
         return int(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                                   check=True).stdout)
-    assert faults(False) > 100
-    assert faults(True) < 30
+    assert faults(False) > 4 * 2000
+    assert faults(True) < 2000

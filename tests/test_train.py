@@ -143,8 +143,9 @@ def test_checkpoint_from_another_config_is_a_clear_error_and_changes_nothing(fin
 @pytest.mark.slow
 def test_load_model_gives_the_trained_weights_in_eval_mode(finished_run):
     model, ck = checkpoint.load_model(finished_run / "ckpt.pt")
-    assert not model.training and ck["step"] == 1
-    assert all(torch.equal(v, ck["model"][k]) for k, v in model.state_dict().items())
+    assert not model.training and ck["step"] == 1 and ck["last_stage"] == 0
+    saved = torch.load(finished_run / "ckpt.pt", weights_only=True)["model"]
+    assert all(torch.equal(v, saved[k]) for k, v in model.state_dict().items())
 
 
 def test_unknown_preset_data_source_or_field_is_a_clear_error(tmp_path):

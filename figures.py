@@ -6,7 +6,8 @@ data.CLASS_COLORS): `plot_frame_truth` (a frame's ground truth, `python -m tools
 evenly spread frames of every evaluation). Map elements are drawn on the ground (z = 0).
 `plot_routing` draws the paper's Fig. 4 from experts.routing_stats; `plot_curves` the training
 loss and its Eq. 11 terms from train.py's log; `plot_scene_map` the paper's Fig. 7 (evaluation/scene_maps.py);
-`plot_study` the bar chart of tools/study.py.
+`animate_scene` a scene's BEV predictions with their track ids beside the truth, frame after frame
+(tools/animate.py); `plot_study` the bar chart of tools/study.py.
 """
 from __future__ import annotations
 
@@ -252,5 +253,42 @@ def plot_study(labels: list[str], ours: list[float], spread: list[float], paper:
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
+
+def animate_scene(frames: list[tuple], roi, path, draw_thr: float = 0.4, fps: float = 2.0) -> str:
+    """An animated GIF of a scene in the BEV, one frame of the GIF per frame of the scene: the
+    predictions of score >= draw_thr, each labelled with its track id (a kept id keeps the colour of
+    its label), beside the ground truth, each element labelled with its instance id. frames: per
+    scene frame (scene, frame index, prediction dicts, ground-truth MapElements). Pillow writes it."""
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 2.9))
+
+    def draw(k: int):
+        scene, index, preds, gts = frames[k]
+        shown = [(p["cls"], np.asarray(p["points"]), p["track_id"]) for p in preds if p["score"] >= draw_thr]
+        truth = [(e.cls, np.asarray(e.points), e.instance_id) for e in gts]
+        panels = [(f"prediction (score >= {draw_thr:.2f}, track ids)", shown),
+                  ("ground truth (instance ids)", truth)]
+        for ax, (title, lines) in zip(axes, panels, strict=True):
+            ax.cla()
+            for cls, pts, ident in lines:
+                ax.plot(pts[:, 0], pts[:, 1], "-", color=CLASS_COLORS[cls], lw=1.5)
+                if ident >= 0:
+                    mid = pts[len(pts) // 2]
+                    ax.text(mid[0], mid[1], str(ident), fontsize=6, color=f"C{ident % 10}",
+                            ha="center", va="center", bbox=dict(boxstyle="round,pad=0.1", fc="white", lw=0))
+            ax.plot([0], [0], "k>", ms=6)                                      # the ego, facing +x
+            ax.set(xlim=(-roi[0] / 2, roi[0] / 2), ylim=(-roi[1] / 2, roi[1] / 2), aspect="equal")
+            ax.set_title(f"{title}\n{scene} frame {index} (x forward, y left)", fontsize=7)
+            ax.tick_params(labelsize=6)
+        return list(axes)
+
+    fig.tight_layout()
+    FuncAnimation(fig, draw, frames=len(frames)).save(str(path), writer=PillowWriter(fps=fps))
     plt.close(fig)
     return str(path)

@@ -316,13 +316,13 @@ def evaluate_checkpoint(ckpt_path, out, device="auto", data: str | None = None, 
                         thresholds: str | None = None, frames: int | None = None, figures: int = 4,
                         draw_thr: float = 0.4, jitter: float | None = None,
                         reset_every: int | None = None, track_thr: float | None = None,
-                        scene_maps: int = 0, threads: int | None = None) -> dict:
+                        scene_maps: int = 2, threads: int | None = None) -> dict:
     """Evaluate a train.py checkpoint on the validation scenes of its data source (or of `data` /
     `dataroot`), print the AP table, write OUT/metrics.json and the figures; returns the metrics.
 
     thresholds: a THRESHOLDS name (default: the model ROI's standard set). jitter, reset_every,
-    track_thr: the probes of evaluation/diagnostics.py (None: off). scene_maps: evaluate the first K scenes
-    in full (not `frames`) and write their maps (evaluation/scene_maps.py, predictions >= draw_thr).
+    track_thr: the probes of evaluation/diagnostics.py (None: off). scene_maps: write the maps of the
+    first K scenes evaluated (evaluation/scene_maps.py, predictions >= draw_thr; 0: none).
     threads: torch CPU threads (None: 1 on CPU, as train.py: batch-1 inference is small ops, and a
     second thread stalls when another process takes a core).
     FileNotFoundError / ValueError name the path or the setting that is wrong; nothing is
@@ -348,8 +348,6 @@ def evaluate_checkpoint(ckpt_path, out, device="auto", data: str | None = None, 
             cfg.data, source=data or cfg.data.source, dataroot=dataroot or cfg.data.dataroot))
     source = make_dataset(cfg, "val").source
     kept = [] if scene_maps else None
-    if scene_maps:
-        frames = sum(n for _, n in source.scenes()[:scene_maps])
     name = thresholds or default_thresholds(cfg.model.roi)
     print(f"eval: {ckpt_path} (step {ckpt['step']}) on {cfg.data.source} val, thresholds {name} "
           f"{THRESHOLDS[name]} m, on {device}", flush=True)
@@ -364,7 +362,9 @@ def evaluate_checkpoint(ckpt_path, out, device="auto", data: str | None = None, 
                    jitter_at_eval=jitter, reset_every=reset_every, track_score_thr=cfg.model.track_score_thr)
     out.mkdir(parents=True, exist_ok=True)
     if scene_maps:
-        sm = metrics["scene_maps"] = write_scene_maps(build_scene_maps(kept, draw_thr), out,
+        first = {scene for scene, _ in source.scenes()[:scene_maps]}
+        sm = metrics["scene_maps"] = write_scene_maps(build_scene_maps([k for k in kept if k[0] in first],
+                                                                       draw_thr), out,
                                                       partial(chamfer_ap, thresholds=THRESHOLDS[name]))
         print(f"scene maps of {len(sm['figures'])} scenes: mAP merged by track id {sm['merged']['mAP']:.4f}, "
               f"accumulated {sm['accumulated']['mAP']:.4f}")
@@ -393,10 +393,10 @@ def main(argv: list[str] | None = None) -> None:
                         help="score threshold of the drawn predictions (default 0.4, MapTracker's thr_det)")
     parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
                         help="auto: CUDA when available")
-    parser.add_argument("--scene-maps", type=int, default=0, metavar="K",
-                        help="Fig. 7: evaluate the first K val scenes in full and write OUT/scene_NAME.png "
-                             "(predictions >= --draw-thr merged by track id, beside the accumulated ones and "
-                             "the ground-truth map) and OUT/scene_maps.json (their Chamfer AP)")
+    parser.add_argument("--scene-maps", type=int, default=2, metavar="K",
+                        help="Fig. 7: OUT/scene_NAME.png of the first K val scenes evaluated (default 2; "
+                             "predictions >= --draw-thr merged by track id, beside the accumulated ones and "
+                             "the ground-truth map) and OUT/scene_maps.json (their Chamfer AP); 0: none")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch CPU threads (default 1: see train.py --help)")
     add_probe_arguments(parser)                 # --jitter, --reset-every, --track-thr

@@ -15,7 +15,7 @@ from training.checkpoint import load_model, read_weights
 @pytest.mark.slow
 def test_the_card_describes_the_files_and_stages_it_ships(tmp_path):
     a = cli(tmp_path / "a", "--steps", "2", "--eval-every", "1")
-    b = cli(tmp_path / "b", "--steps", "3", "--eval-every", "1", "--init", a["checkpoint"])
+    cli(tmp_path / "b", "--steps", "3", "--eval-every", "1", "--init", a["checkpoint"])
     out = tmp_path / "checkpoints"
     card = ship.main(["--stage", str(tmp_path / "a"), "python train.py A", "c0ffee0",
                       "--stage", str(tmp_path / "b"), "python train.py B", "beef123", "--out", str(out)])

@@ -1,15 +1,18 @@
-"""The README's pictures, made from finished runs, each recorded with the command and the commit
-that made it.
+"""The README's pictures, made from the shipped model and a quick start, each recorded with the
+command and the commit that made it.
 
-    python -m tools.readme_figures --quick runs/toy --hour runs/hour \\
-        --curves joint=runs/joint staged=runs/staged --out docs/figures
+    python eval.py --ckpt checkpoints/toy.pt --out runs/shipped
+    python -m tools.animate --ckpt checkpoints/toy.pt --out runs/shipped/scene.gif
+    python -m tools.readme_figures --shipped runs/shipped --quick runs/toy --curve checkpoints/curve.jsonl \\
+        --out docs/figures
 
 Writes into --out: `toy_frame.png` (a toy validation frame with its ground truth: the six cameras
-and the BEV, as `python -m tools.toy_data --preview` draws it), `quick_prediction.png` and
-`hour_prediction.png` (the same validation frame predicted by each run's final evaluation, beside
-the ground truth: eval.py's frame figure), `learning_curves.png` (tools.curves of the --curves
-runs), `routing.png` (the paper's Fig. 4 from the --hour run's evaluation) and `figures.md` (what
-made each picture: this command, the commit, the runs' configurations).
+and the BEV, as `python -m tools.toy_data --preview` draws it), `shipped_prediction.png` and
+`quick_prediction.png` (the same validation frame predicted by the shipped model and by the quick
+start, beside the ground truth: eval.py's frame figure), `scene.gif` (the shipped model over a val
+scene, tools.animate), `routing.png` (the paper's Fig. 4 of the shipped model's router),
+`learning_curve.png` (the shipped model's training, stage after stage: tools.ship's curve.jsonl)
+and `figures.md` (what made each picture: this command, the commit, the runs).
 """
 from __future__ import annotations
 
@@ -25,11 +28,11 @@ from datasets import make_dataset
 from figures import plot_frame_truth, plot_learning_curves
 
 
-def first_frame_figure(run: Path) -> Path:
-    """The first of a run's evaluation frame figures (eval.py draws the same frames for every run)."""
-    found = sorted((run / "eval").glob("frame_*.png"))
+def first_frame_figure(evaluated: Path) -> Path:
+    """The first of an evaluation's frame figures (eval.py draws the same frames for every model)."""
+    found = sorted(evaluated.glob("frame_*.png"))
     if not found:
-        raise FileNotFoundError(f"{run / 'eval'}: no frame figure; evaluate the run with eval.py first")
+        raise FileNotFoundError(f"{evaluated}: no frame figure; evaluate the model with eval.py first")
     return found[0]
 
 
@@ -49,47 +52,47 @@ def main(argv=None) -> list[Path]:
     p = argparse.ArgumentParser(prog="python -m tools.readme_figures", description=__doc__.split("\n\n")[0],
                                 epilog=__doc__.split("\n\n", 1)[1],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--quick", required=True, type=Path, help="the quick start's run folder (evaluated)")
-    p.add_argument("--hour", required=True, type=Path, help="a longer run's folder (evaluated)")
-    p.add_argument("--curves", nargs="+", default=[], metavar="LABEL=RUN",
-                   help="runs whose learning curves are drawn side by side (train.py --eval-every)")
+    p.add_argument("--shipped", required=True, type=Path,
+                   help="eval.py's output folder of the shipped model (frames, routing.png, scene.gif)")
+    p.add_argument("--quick", required=True, type=Path, help="a quick start's run folder (evaluated)")
+    p.add_argument("--curve", required=True, type=Path, help="the shipped model's curve.jsonl (tools.ship)")
     p.add_argument("--out", required=True, type=Path, help="folder of the pictures")
     args = p.parse_args(argv)
-    curves = dict(item.split("=", 1) for item in args.curves)
     try:
-        frames = {name: first_frame_figure(run) for name, run in (("quick", args.quick), ("hour", args.hour))}
-        routing = args.hour / "eval" / "routing.png"
-        if not routing.is_file():
-            raise FileNotFoundError(f"{routing}: no routing figure (a model with sparse experts draws it)")
-        logs = {label: Path(run) / "train.jsonl" for label, run in curves.items()}
-        missing = [str(log) for log in logs.values() if not log.is_file()]
+        frames = {"shipped": first_frame_figure(args.shipped),
+                  "quick": first_frame_figure(args.quick / "eval")}
+        copied = {name: args.shipped / name for name in ("routing.png", "scene.gif")}
+        missing = [str(path) for path in (*copied.values(), args.curve) if not path.is_file()]
         if missing:
-            raise FileNotFoundError(f"no train.jsonl in {missing}")
+            raise FileNotFoundError(f"missing {missing} (eval.py draws routing.png, tools.animate scene.gif, "
+                                    f"tools.ship curve.jsonl)")
     except FileNotFoundError as e:
         p.error(str(e))
     args.out.mkdir(parents=True, exist_ok=True)
     scene, index = frames["quick"].stem.removeprefix("frame_").rsplit("_", 1)
-    run = make_config("toy")                                           # the toy world the runs evaluate on
+    run = make_config("toy")                                           # the toy world the models evaluate on
     source = make_dataset(run, "val").source
     written = [Path(plot_frame_truth(source.frame(scene, int(index)), run.model.roi, run.model.seg_shape,
                                      str(args.out / "toy_frame.png"), run.toy.cameras))]
     for name, path in frames.items():
         written.append(Path(shutil.copyfile(path, args.out / f"{name}_prediction.png")))
-    written.append(Path(shutil.copyfile(routing, args.out / "routing.png")))
-    if logs:
-        plot_learning_curves(logs, args.out / "learning_curves.png")
-        written.append(args.out / "learning_curves.png")
-    runs = {"quick": args.quick, "hour": args.hour, **{f"curve {k}": Path(v) for k, v in curves.items()}}
+    for name, path in copied.items():
+        written.append(Path(shutil.copyfile(path, args.out / name)))
+    plot_learning_curves({"": args.curve}, args.out / "learning_curve.png")
+    written.append(args.out / "learning_curve.png")
+    shipped = json.loads((args.shipped / "metrics.json").read_text())
+    quick_metrics = args.quick / "eval" / "metrics.json"
+    quick = json.loads(quick_metrics.read_text())["mAP"] if quick_metrics.is_file() else None
+    cfg = json.loads((args.quick / "config.json").read_text())
     lines = ["# The README's pictures", "", f"Made at commit {commit()} by", "",
              "    python -m tools.readme_figures " + " ".join(argv if argv is not None else sys.argv[1:]), "",
-             f"from the validation frame {scene} {index} (toy world). The runs:", ""]
-    for name, folder in runs.items():
-        cfg = json.loads((folder / "config.json").read_text())
-        metrics = folder / "eval" / "metrics.json"
-        score = json.loads(metrics.read_text())["mAP"] if metrics.is_file() else None
-        score = f", mAP {score:.3f} on the val scenes" if score is not None else ""
-        lines.append(f"- {name}: `{folder}`, preset {cfg['preset']}, stages {cfg['train']['stages']!r}, "
-                     f"seed {cfg['train']['seed']}{score}")
+             f"from the validation frame {scene} {index} (toy world):", "",
+             f"- shipped: `{args.shipped}`, the evaluation of `{shipped['checkpoint']}` (step "
+             f"{shipped['step']}), mAP {shipped['mAP']:.3f} on {shipped['num_frames']} val frames",
+             f"- quick: `{args.quick}`, preset {cfg['preset']}, stages {cfg['train']['stages']!r}, "
+             f"init {cfg['train']['init'] or 'none'!r}"
+             + (f", mAP {quick:.3f} on the val scenes" if quick is not None else ""),
+             f"- learning curve: `{args.curve}`"]
     (args.out / "figures.md").write_text("\n".join(lines) + "\n")
     written.append(args.out / "figures.md")
     for path in written:

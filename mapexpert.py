@@ -203,7 +203,7 @@ class MapExpert(nn.Module):
 
     def forward(self, images: Tensor, ego2img: Tensor, ego2global: Tensor, scenes: list[str],
                 state: State | None = None, bev_truth: Tensor | None = None,
-                lever_targets=None, lidar: tuple[Tensor, Tensor] | None = None, *,
+                lever_targets: levers.DNTargets | None = None, lidar: tuple[Tensor, Tensor] | None = None, *,
                 vector: bool = True, backbone_grad: bool = True, tracks: bool = True
                 ) -> tuple[FrameOutput, State]:
         """images (B, N, 3, H, W) in [0, 1]; ego2img (B, N, 4, 4); ego2global (B, 4, 4) float64;

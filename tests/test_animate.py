@@ -10,7 +10,7 @@ from tools import animate
 @pytest.mark.slow
 def test_the_animation_has_one_frame_per_scene_frame(tmp_path):
     run = cli(tmp_path / "run", "--steps", "1")
-    gif = animate.main(["--ckpt", run["checkpoint"], "--out", str(tmp_path / "scene.gif")])
+    gif = animate.main(["--ckpt", run["checkpoint"], "--out", str(tmp_path / "new" / "scene.gif")])   # made
     with Image.open(gif) as im:
         assert im.format == "GIF" and im.n_frames == 4          # the tiny toy world's scenes: 4 frames
         first = im.convert("RGB").tobytes()

@@ -11,6 +11,7 @@ its id keeps the colour of its label, so identity switches show as a label chang
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import torch
 
@@ -23,7 +24,7 @@ from training.checkpoint import load_model
 def animate(ckpt, out, scene: int = 0, frames: int | None = None, draw_thr: float = 0.4,
             fps: float = 2.0) -> str:
     """Run a checkpoint (or a whole-model weights file) over val scene number `scene` (its first
-    `frames` frames, all if None) and write the GIF to `out`; returns its path."""
+    `frames` frames, all if None) and write the GIF to `out` (its folder made); returns its path."""
     model, ck = load_model(ckpt)
     cfg = ck["config"]
     source = make_dataset(cfg, "val").source
@@ -37,6 +38,7 @@ def animate(ckpt, out, scene: int = 0, frames: int | None = None, draw_thr: floa
     run_scenes(model, one, cfg.model, keep=kept, log=lambda line: None,
                vector=cfg.vector_trained(ck["last_stage"]))
     shown = [(name, i, preds, gts) for i, (_, _, preds, gts) in enumerate(kept)]
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
     return animate_scene(shown, cfg.model.roi, out, draw_thr, fps)
 
 

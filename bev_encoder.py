@@ -45,8 +45,8 @@ def deformable_sample(values: list[Tensor], locations: Tensor, weights: Tensor) 
 
     The samples are laid out (B*M, d, P, Q), the points before the queries, so that grid_sample
     runs along the long query axis and the weighted sum over the points reduces an outer
-    dimension: on the CPU both are faster than with the P points last (docs/benchmarks.md,
-    "The training step").
+    dimension: on the CPU both are faster than with the P points last (docs/experiments.md,
+    "The training step's rewrites").
     """
     B, Q, M, L, P, _ = locations.shape
     d = values[0].shape[2]

@@ -151,7 +151,8 @@ PAPER_STAGES = {
 }
 
 # The toy world on a CPU, in minutes: a from-scratch ResNet-10 (no ImageNet weights, so no lr_mult
-# on it), a short warm-up; the shares and batches measured in docs/benchmarks.md ("Training stages").
+# on it), a short warm-up; the shares and batches measured in docs/experiments.md ("Training stages
+# against joint").
 TOY_STAGES = {
     "joint": (Stage(),),
     "maptracker": (

@@ -241,7 +241,7 @@ def train(cfg: RunConfig, out_dir, *, steps: int | None = None, minutes: float |
     explicit total) the stages' epochs; fit_schedule: fit each stage's length to its share of
     `minutes` from the speed of its steps (Budget). resume: a checkpoint to continue from exactly;
     its configuration is used, and `cfg` (when not None) must equal it. threads: torch CPU threads
-    per process (None: 1 on CPU, where a second thread does not pay: docs/benchmarks.md, "Threads
+    per process (None: 1 on CPU, where a second thread does not pay: docs/experiments.md, "Threads
     and processes"). eval_every: the learning curve's period, steps ("500") or minutes ("2m"), on
     `eval_frames` val frames. clock: seconds. A stop signal (training.signals.Interrupt) ends the run
     after the current step and its checkpoint, without evaluation; a second one, or one during the

@@ -257,6 +257,36 @@ def test_every_link_and_image_of_the_docs_is_in_the_repository():
     assert bad == [], "\n".join(bad)
 
 
+def markdown_tables(text: str) -> list[list[list[str]]]:
+    """The tables of a markdown text: each a list of rows (the header first, the separator dropped),
+    each row its cells stripped."""
+    tables, current = [], []
+    for line in text.splitlines() + [""]:
+        if line.startswith("|"):
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            if not all(re.fullmatch(r":?-+:?", c) for c in cells):
+                current.append(cells)
+        elif current:
+            tables.append(current)
+            current = []
+    return tables
+
+
+def test_every_benchmark_row_names_its_command_date_commit_and_box():
+    """docs/benchmarks.md holds current figures only, each traceable: every table has the columns
+    command, date, commit and box, and every row fills them (a commit is a hash)."""
+    tables = markdown_tables((REPO / "docs" / "benchmarks.md").read_text())
+    assert len(tables) >= 5
+    for table in tables:
+        header = [h.lower() for h in table[0]]
+        assert {"command", "date", "commit", "box"} <= set(header), table[0]
+        for row in table[1:]:
+            got = dict(zip(header, row, strict=True))
+            assert all(got[k] for k in ("command", "date", "commit", "box")), row
+            assert re.fullmatch(r"\d{4}-\d{2}-\d{2}", got["date"]), row
+            assert re.search(r"[0-9a-f]{7}", got["commit"]), row
+
+
 def test_the_readme_cites_tests_that_exist():
     """Every `test_X.py::name` (or `::name` after it) in the README's paper-to-code table."""
     text = (REPO / "README.md").read_text()

@@ -482,7 +482,7 @@ def test_an_unwritable_out_is_a_clear_error_before_any_work(tmp_path):
 @pytest.mark.slow
 def test_default_is_one_thread_on_cpu(tmp_path):
     """The toy model gains nothing from a second intra-op thread and loses 4x when another process
-    takes a core (docs/benchmarks.md, "Threads"), so a CPU run without --threads uses one."""
+    takes a core (docs/experiments.md, "Threads and processes"), so a CPU run without --threads uses one."""
     torch.set_num_threads(2)
     try:
         train.main(["--preset", "toy", "--out", str(tmp_path), "--no-eval", "--steps", "1"]

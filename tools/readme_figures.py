@@ -81,8 +81,7 @@ def main(argv=None) -> list[Path]:
     plot_learning_curves({"": args.curve}, args.out / "learning_curve.png")
     written.append(args.out / "learning_curve.png")
     shipped = json.loads((args.shipped / "metrics.json").read_text())
-    quick_metrics = args.quick / "eval" / "metrics.json"
-    quick = json.loads(quick_metrics.read_text())["mAP"] if quick_metrics.is_file() else None
+    quick = json.loads((args.quick / "eval" / "metrics.json").read_text())["mAP"]   # beside its frames
     cfg = json.loads((args.quick / "config.json").read_text())
     lines = ["# The README's pictures", "", f"Made at commit {commit()} by", "",
              "    python -m tools.readme_figures " + " ".join(argv if argv is not None else sys.argv[1:]), "",
@@ -90,8 +89,7 @@ def main(argv=None) -> list[Path]:
              f"- shipped: `{args.shipped}`, the evaluation of `{shipped['checkpoint']}` (step "
              f"{shipped['step']}), mAP {shipped['mAP']:.3f} on {shipped['num_frames']} val frames",
              f"- quick: `{args.quick}`, preset {cfg['preset']}, stages {cfg['train']['stages']!r}, "
-             f"init {cfg['train']['init'] or 'none'!r}"
-             + (f", mAP {quick:.3f} on the val scenes" if quick is not None else ""),
+             f"init {cfg['train']['init'] or 'none'!r}, mAP {quick:.3f} on the val scenes",
              f"- learning curve: `{args.curve}`"]
     (args.out / "figures.md").write_text("\n".join(lines) + "\n")
     written.append(args.out / "figures.md")

@@ -157,7 +157,7 @@ def ship(stages: list[tuple[Path, str, str]], out: Path, made_by: str) -> dict:
     if not kept:
         written = write_weights(out / "toy.pt", cfg, model, ["model"], False, ck["step"], ck["last_stage"])
     write_weights(out / "toy_bev.pt", cfg, model, bev_parts(model), kept, ck["step"], ck["last_stage"])
-    shipped, _ = load_model(out / "toy.pt")
+    shipped = half if kept else model               # what toy.pt holds (float32: the model itself)
     check = summary(scores(shipped, cfg, CHECK_FRAMES))
     everything = summary(scores(shipped, cfg, None))
     merged_curve([s[0] for s in stages], out / "curve.jsonl")

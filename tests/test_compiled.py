@@ -2,6 +2,7 @@
 without a C++ compiler trains eagerly, saying so; the heap settings of training/memory.py."""
 import ctypes.util
 import platform
+import statistics
 import subprocess
 import sys
 
@@ -48,12 +49,12 @@ from tools.bench_train import Variant, batches
 v = Variant("toy", [], "toy")
 data = batches(v, 2)
 num_pos = torch.full((v.clip_len,), 3.0)
-for i in range(5):
+for i in range(3):
     v.step(data[i % 2], num_pos)
-before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-for i in range(4):
+for i in range(8):
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     v.step(data[i % 2], num_pos)
-print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+    print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 """
 
 
@@ -61,12 +62,13 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 @pytest.mark.skipif(platform.system() != "Linux" or "libc.so" not in str(ctypes.util.find_library("c")),
                     reason="glibc's mallopt")
 def test_with_the_heap_settings_a_training_step_does_not_fault_its_memory_in_again():
-    """The kernel's count of minor page faults in 4 toy training steps after 5: thousands a step
-    under glibc's defaults (freed blocks go back to the kernel), next to none once keep_freed_memory
-    keeps them in the heap."""
-    def faults(keep: bool) -> int:
+    """The kernel's count of minor page faults in each of 8 toy training steps after 3: thousands a
+    step under glibc's defaults (freed blocks go back to the kernel), next to none once
+    keep_freed_memory keeps them in the heap. The median step, since a step now and then grows the
+    heap once (up to ~5,000 faults measured) whatever the settings."""
+    def median_faults(keep: bool) -> int:
         code = FAULTS.format(repo=str(REPO), keep=keep)
-        return int(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                                  check=True).stdout)
-    assert faults(False) > 4 * 2000
-    assert faults(True) < 2000
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+        return int(statistics.median(int(n) for n in out.stdout.split()))
+    assert median_faults(False) > 2000
+    assert median_faults(True) < 500

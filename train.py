@@ -23,7 +23,8 @@ top to bottom:
 Beside the method, read after it (training/): checkpoints, the resumable data order, stop signals,
 the --minutes budget, the learning curve, DDP and the progress line, each called in one line.
 
-Run `python train.py --help`; the main command is `python train.py --preset toy --minutes 20`.
+Run `python train.py --help`; the main command (the README's quick start) is
+`python train.py --preset toy --minutes 10 --eval-every 2.5m --init checkpoints/toy_bev.pt --out runs/toy`.
 """
 from __future__ import annotations
 
@@ -332,12 +333,13 @@ def main(argv=None, clock=time.perf_counter) -> dict | None:
         description="Train MapExpert on clips, in MapTracker's stages or jointly (Eq. 11 losses, track-aware "
                     "matching), then evaluate it on the validation scenes and draw the figures.",
         epilog="examples:\n"
-               "  python train.py --preset toy --minutes 20 --out runs/toy       # the main job (CPU)\n"
+               "  python train.py --preset toy --minutes 10 --eval-every 2.5m --init checkpoints/toy_bev.pt "
+               "--out runs/toy   # the main job (CPU), from the shipped BEV\n"
+               "  python train.py --preset toy --minutes 20 --out runs/scratch   # every weight fresh\n"
                "  python train.py --preset toy --minutes 20 --set train.stages=joint --out runs/joint\n"
                "  python train.py --preset toy --steps 200 --set model.use_experts=false "
                "--set model.fusion=none  # baseline\n"
                "  python train.py --resume runs/toy/ckpt.pt --steps 500          # continue exactly\n"
-               "  python train.py --preset toy --init checkpoints/toy_bev.pt --minutes 10   # shipped BEV\n"
                "  python train.py --preset toy --print-config                    # every setting of the run\n"
                "  torchrun --nproc_per_node 2 train.py --preset toy --steps 500 --out runs/ddp\n"
                "  python train.py --preset nuscenes --data nuscenes --dataroot /data/nuscenes "

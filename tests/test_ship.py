@@ -38,3 +38,33 @@ def test_the_card_describes_the_files_and_stages_it_ships(tmp_path):
     model, ck = load_model(out / "toy.pt")
     check = ship.summary(ship.scores(model, ck["config"], ship.CHECK_FRAMES))
     assert check["mAP"] == pytest.approx(card["check"]["figures"]["mAP"], abs=1e-12)
+
+
+@pytest.mark.slow
+def test_a_stage_after_a_shipped_model_goes_on_from_its_card_and_curve(tmp_path):
+    """--after the folder it writes into: the earlier card's stages and curve come first, read before
+    they are overwritten, and the new stage's curve goes on from their training seconds."""
+    cli(tmp_path / "a", "--steps", "2", "--eval-every", "1")
+    out = tmp_path / "checkpoints"
+    first = ship.main(["--stage", str(tmp_path / "a"), "python train.py A", "c0ffee0", "--out", str(out)])
+    before = [json.loads(line) for line in (out / "curve.jsonl").read_text().splitlines()]
+    cli(tmp_path / "c", "--steps", "3", "--eval-every", "1", "--init", str(out / "toy.pt"))
+    card = ship.main(["--after", str(out), "--stage", str(tmp_path / "c"), "python train.py C", "abc1234",
+                      "--out", str(out)])
+    assert card["stages"][0] == first["stages"][0]
+    assert [(r["steps"], r["commit"]) for r in card["stages"]] == [(2, "c0ffee0"), (3, "abc1234")]
+    curve = [json.loads(line) for line in (out / "curve.jsonl").read_text().splitlines()]
+    assert curve[:len(before)] == before
+    added = curve[len(before):]
+    assert added and {r["sitting"] for r in added} == {2}
+    assert [r["stage_start"]["stage"] for r in curve if "stage_start" in r] == [1, 2]
+    assert min(r["train_s"] for r in added) >= first["stages"][0]["minutes"] * 60
+    assert "`python train.py A`" in (out / "README.md").read_text()
+
+
+def test_after_a_folder_without_a_card_is_refused_by_name(tmp_path, capsys):
+    for name in ("ckpt.pt", "train.jsonl"):        # a stage folder as far as the check looks
+        (tmp_path / name).touch()
+    with pytest.raises(SystemExit):
+        ship.main(["--after", str(tmp_path), "--stage", str(tmp_path), "python train.py", "abc1234"])
+    assert f"--after {tmp_path}: not a shipped model's card.json" in capsys.readouterr().err

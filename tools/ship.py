@@ -3,7 +3,12 @@
     python -m tools.ship --stage runs/long_staged "python train.py ..." f0b5098 \
                          --stage runs/long_b "torchrun ... --init runs/long_staged/ckpt.pt" abc1234
 
-The last --stage's checkpoint is the model. Writes into --out (default checkpoints/):
+    python -m tools.ship --after checkpoints \
+                         --stage runs/long_c "torchrun ... --init checkpoints/toy.pt" 0123abc
+
+The last --stage's checkpoint is the model. With --after, the stages went on from a model shipped
+before (the first --stage's --init): its card's stages and its curve come first, so a later sitting
+adds a stage without the run folders of the earlier ones. Writes into --out (default checkpoints/):
 
 - `toy.pt`: the whole model (training/weights.py: weights and RunConfig, no optimiser), in float16
   when the float16 model evaluates as the float32 one within FLOAT16_MAP_TOL on the first
@@ -26,6 +31,7 @@ import json
 import shlex
 import subprocess
 import sys
+from dataclasses import dataclass
 from datetime import date
 from pathlib import Path
 
@@ -46,6 +52,19 @@ USE = ["python eval.py --ckpt checkpoints/toy.pt --out runs/shipped   # its scor
        "python train.py --preset toy --init checkpoints/toy_bev.pt --minutes 10   # from its BEV path"]
 
 
+@dataclass(frozen=True)
+class Shipped:
+    """What a model shipped before brings to the card of one trained on from it (--after)."""
+    stages: tuple = ()      # its card's stage rows, in order
+    curve: tuple = ()       # its curve.jsonl records
+
+    @staticmethod
+    def read(folder: Path) -> Shipped:
+        card = json.loads((folder / "card.json").read_text())
+        lines = (folder / "curve.jsonl").read_text().splitlines()
+        return Shipped(tuple(card["stages"]), tuple(json.loads(x) for x in lines if x.strip()))
+
+
 def sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
@@ -63,11 +82,15 @@ def summary(m: dict) -> dict:
     return {k: m[k] for k in keep if k in m}
 
 
-def merged_curve(stages: list[Path], path: Path) -> list[dict]:
-    """The "curve" and "stage_start" records of the stages' train.jsonl, one after the other: a run's
-    training seconds go on from the end of the one before, its training stages numbered on."""
-    out, offset, number = [], 0.0, 0
-    for k, run in enumerate(stages):
+def merged_curve(stages: list[Path], path: Path, before: Shipped) -> list[dict]:
+    """The "curve" and "stage_start" records of the stages' train.jsonl, one after the other and after
+    the curve of the model shipped before: a run's training seconds go on from the end of the one
+    before, its training stages and sittings numbered on."""
+    out = list(before.curve)
+    offset = sum(r["minutes"] * 60 for r in before.stages)
+    number = sum("stage_start" in r for r in out)
+    sittings = len(before.stages)
+    for k, run in enumerate(stages, sittings):
         for line in (run / "train.jsonl").read_text().splitlines():
             r = json.loads(line) if line.strip() else {}
             if "stage_start" in r:
@@ -80,8 +103,8 @@ def merged_curve(stages: list[Path], path: Path) -> list[dict]:
     return out
 
 
-def stage_rows(stages: list[tuple[Path, str, str]]) -> list[dict]:
-    rows = []
+def stage_rows(stages: list[tuple[Path, str, str]], before: Shipped) -> list[dict]:
+    rows = list(before.stages)
     for run, command, commit in stages:
         ck = load_checkpoint(run / "ckpt.pt")
         world = ck["world_size"]
@@ -143,7 +166,7 @@ def card_text(card: dict) -> str:
     return "\n".join(lines)
 
 
-def ship(stages: list[tuple[Path, str, str]], out: Path, made_by: str) -> dict:
+def ship(stages: list[tuple[Path, str, str]], out: Path, made_by: str, before: Shipped = Shipped()) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     final = stages[-1][0] / "ckpt.pt"
     model, ck = load_model(final)
@@ -160,7 +183,7 @@ def ship(stages: list[tuple[Path, str, str]], out: Path, made_by: str) -> dict:
     shipped = half if kept else model               # what toy.pt holds (float32: the model itself)
     check = summary(scores(shipped, cfg, CHECK_FRAMES))
     everything = summary(scores(shipped, cfg, None))
-    merged_curve([s[0] for s in stages], out / "curve.jsonl")
+    merged_curve([s[0] for s in stages], out / "curve.jsonl", before)
     plot_learning_curves({"": out / "curve.jsonl"}, out / "learning_curve.png")
     storage = "float16" if kept else "float32"
     files = [{"name": "toy.pt", "holds": "the whole model: weights, RunConfig, steps", "storage": storage},
@@ -176,7 +199,7 @@ def ship(stages: list[tuple[Path, str, str]], out: Path, made_by: str) -> dict:
     scene_frames = sorted({n for _, n in make_dataset(cfg, "val").source.scenes()})
     card = {"made_by": made_by, "ship_commit": commit or "unknown", "date": date.today().isoformat(),
             "scene_frames": "/".join(map(str, scene_frames)), "files": files,
-            "stages": stage_rows(stages), "all_frames": everything,
+            "stages": stage_rows(stages, before), "all_frames": everything,
             "float16": {"frames": FLOAT16_FRAMES, "float32_mAP": base["mAP"], "float16_mAP": half_m["mAP"],
                         "tolerance": FLOAT16_MAP_TOL, "kept": kept},
             "check": {"frames": CHECK_FRAMES, "tolerance": CHECK_TOL, "figures": check},
@@ -194,6 +217,9 @@ def main(argv=None) -> dict:
                    metavar=("RUN", "COMMAND", "COMMIT"),
                    help="a training stage: its run folder, the command that trained it, its code's commit "
                         "(repeat, in order; the last one's checkpoint is shipped)")
+    p.add_argument("--after", type=Path, metavar="DIR",
+                   help="a shipped model's folder (its card.json and curve.jsonl) that the first --stage "
+                        "went on from: its stages and curve come first (may be --out: read before writing)")
     p.add_argument("--out", type=Path, default=Path("checkpoints"),
                    help="where to write (default checkpoints/)")
     args = p.parse_args(argv)
@@ -201,9 +227,15 @@ def main(argv=None) -> dict:
     for run, _, _ in stages:
         if not (run / "ckpt.pt").is_file() or not (run / "train.jsonl").is_file():
             p.error(f"--stage {run}: no ckpt.pt and train.jsonl there")
+    before = Shipped()
+    if args.after is not None:
+        try:
+            before = Shipped.read(args.after)
+        except (OSError, ValueError, KeyError) as e:
+            p.error(f"--after {args.after}: not a shipped model's card.json and curve.jsonl ({e})")
     torch.set_num_threads(1)
     made_by = shlex.join(["python", "-m", "tools.ship", *(sys.argv[1:] if argv is None else argv)])
-    card = ship(stages, args.out, made_by)
+    card = ship(stages, args.out, made_by, before)
     m = card["all_frames"]
     print(f"wrote {args.out}: toy.pt, toy_bev.pt, card.json, README.md; mAP {m['mAP']:.4f} on "
           f"{m['num_frames']} val frames")

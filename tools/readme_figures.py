@@ -68,6 +68,7 @@ def main(argv=None) -> list[Path]:
                                     f"tools.ship curve.jsonl)")
     except FileNotFoundError as e:
         p.error(str(e))
+    made_at = commit()                           # before the pictures below change the tree
     args.out.mkdir(parents=True, exist_ok=True)
     scene, index = frames["quick"].stem.removeprefix("frame_").rsplit("_", 1)
     run = make_config("toy")                                           # the toy world the models evaluate on
@@ -83,7 +84,7 @@ def main(argv=None) -> list[Path]:
     shipped = json.loads((args.shipped / "metrics.json").read_text())
     quick = json.loads((args.quick / "eval" / "metrics.json").read_text())["mAP"]   # beside its frames
     cfg = json.loads((args.quick / "config.json").read_text())
-    lines = ["# The README's pictures", "", f"Made at commit {commit()} by", "",
+    lines = ["# The README's pictures", "", f"Made at commit {made_at} by", "",
              "    python -m tools.readme_figures " + " ".join(argv if argv is not None else sys.argv[1:]), "",
              f"from the validation frame {scene} {index} (toy world):", "",
              f"- shipped: `{args.shipped}`, the evaluation of `{shipped['checkpoint']}` (step "

@@ -191,7 +191,7 @@ def train_loop(run: Run, limit: int | None, budget: Budget, progress: Progress, 
                 run.engine = wrap(ClipLoss(run.model, run.cfg.loss, tc.amp), run.world)   # DDP if several
                 budget.stage(k)
                 progress.start_stage(k)
-                if curve is not None and run.step == run.first(k):          # begins, not resumes
+                if curve is not None and run.rank == 0 and run.step == run.first(k):   # begins, not resumes
                     curve.mark_stage(run.step, budget.trained(), k, stages[k].name)
                 n = 0
             stage, local = stages[k], run.step - run.first(k)

@@ -176,7 +176,8 @@ def test_ddp_two_cpu_processes_equal_one_process_with_the_same_global_batch(tmp_
     sets = ["train.batch_size=1", "model.jitter_std=0.0"]       # jitter draws differ per process
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--nnodes=1",
            f"--master_port={free_port()}", str(REPO / "train.py"), "--preset", "toy", "--out",
-           str(tmp_path / "ddp"), "--no-eval", "--threads", "1", "--steps", "3", "--device", "cpu"]
+           str(tmp_path / "ddp"), "--no-eval", "--threads", "1", "--steps", "3", "--device", "cpu",
+           "--eval-every", "3", "--eval-frames", "2"]
     cmd += [a for s in (*TINY, *sets) for a in ("--set", s)]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)  # a hang guard
@@ -186,6 +187,9 @@ def test_ddp_two_cpu_processes_equal_one_process_with_the_same_global_batch(tmp_
     ddp, one = params(tmp_path / "ddp" / "ckpt.pt"), params(tmp_path / "one" / "ckpt.pt")
     assert max((ddp[k] - one[k]).abs().max().item() for k in ddp) < 1e-6
     assert len(checkpoint.load_checkpoint(tmp_path / "ddp" / "ckpt.pt")["rng"]) == 2  # one RNG per process
+    log = [json.loads(line) for line in (tmp_path / "ddp" / "train.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log if "stage_start" in r] == [0]       # rank 0 records it, once
+    assert [r["step"] for r in log if "curve" in r] == [3]
 
 
 def test_state_carried_between_frames_holds_no_graph():

@@ -82,7 +82,7 @@ def summary(m: dict) -> dict:
     return {k: m[k] for k in keep if k in m}
 
 
-def merged_curve(stages: list[Path], path: Path, before: Shipped) -> list[dict]:
+def merged_curve(stages: list[Path], path: Path, before: Shipped = Shipped()) -> list[dict]:
     """The "curve" and "stage_start" records of the stages' train.jsonl, one after the other and after
     the curve of the model shipped before: a run's training seconds go on from the end of the one
     before, its sittings numbered on, and the training stages numbered through, one per sitting and
@@ -106,7 +106,7 @@ def merged_curve(stages: list[Path], path: Path, before: Shipped) -> list[dict]:
     return out
 
 
-def stage_rows(stages: list[tuple[Path, str, str]], before: Shipped) -> list[dict]:
+def stage_rows(stages: list[tuple[Path, str, str]], before: Shipped = Shipped()) -> list[dict]:
     rows = list(before.stages)
     for run, command, commit in stages:
         ck = load_checkpoint(run / "ckpt.pt")

@@ -2,7 +2,6 @@
 without a C++ compiler trains eagerly, saying so; the heap settings of training/memory.py."""
 import ctypes.util
 import platform
-import statistics
 import subprocess
 import sys
 
@@ -62,13 +61,14 @@ for i in range(8):
 @pytest.mark.skipif(platform.system() != "Linux" or "libc.so" not in str(ctypes.util.find_library("c")),
                     reason="glibc's mallopt")
 def test_with_the_heap_settings_a_training_step_does_not_fault_its_memory_in_again():
-    """The kernel's count of minor page faults in each of 8 toy training steps after 3: thousands a
-    step under glibc's defaults (freed blocks go back to the kernel), next to none once
-    keep_freed_memory keeps them in the heap. The median step, since a step now and then grows the
-    heap once (up to ~5,000 faults measured) whatever the settings."""
-    def median_faults(keep: bool) -> int:
+    """The kernel's count of minor page faults in each of 8 toy training steps after 3: thousands in
+    every step under glibc's defaults (freed blocks go back to the kernel), none in most once
+    keep_freed_memory keeps them in the heap. The fewest of a step, since faults only add up: a
+    step now and then grows the heap once (up to ~5,000 faults), and other processes can make the
+    kernel move this one's pages (seen beside the suite's other tests), whatever the settings."""
+    def fewest_faults(keep: bool) -> int:
         code = FAULTS.format(repo=str(REPO), keep=keep)
         out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-        return int(statistics.median(int(n) for n in out.stdout.split()))
-    assert median_faults(False) > 2000
-    assert median_faults(True) < 500
+        return min(int(n) for n in out.stdout.split())
+    assert fewest_faults(False) > 2000
+    assert fewest_faults(True) < 200

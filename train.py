@@ -23,8 +23,7 @@ top to bottom:
 Beside the method, read after it (training/): checkpoints, the resumable data order, stop signals,
 the --minutes budget, the learning curve, DDP and the progress line, each called in one line.
 
-Run `python train.py --help`; the main command (the README's quick start) is
-`python train.py --preset toy --minutes 10 --eval-every 2.5m --init checkpoints/toy_bev.pt --out runs/toy`.
+Run `python train.py --help`: its first example is the main command, the README's quick start.
 """
 from __future__ import annotations
 

@@ -43,16 +43,12 @@ def test_the_card_describes_the_files_and_stages_it_ships(tmp_path):
 @pytest.mark.slow
 def test_a_stage_after_a_shipped_model_goes_on_from_its_card_and_curve(tmp_path):
     """--after the folder it writes into: the earlier card's stages and curve come first, read before
-    they are overwritten, and the new stage's curve goes on from their training seconds, its stage
-    start once however many times its log has it."""
+    they are overwritten, and the new stage's curve goes on from their training seconds and stages."""
     cli(tmp_path / "a", "--steps", "2", "--eval-every", "1")
     out = tmp_path / "checkpoints"
     first = ship.main(["--stage", str(tmp_path / "a"), "python train.py A", "c0ffee0", "--out", str(out)])
     before = [json.loads(line) for line in (out / "curve.jsonl").read_text().splitlines()]
     cli(tmp_path / "c", "--steps", "3", "--eval-every", "1", "--init", str(out / "toy.pt"))
-    log = tmp_path / "c" / "train.jsonl"                 # its stage start twice, as one per process
-    start = next(x for x in log.read_text().splitlines() if "stage_start" in x)
-    log.write_text(log.read_text() + start + "\n")
     card = ship.main(["--after", str(out), "--stage", str(tmp_path / "c"), "python train.py C", "abc1234",
                       "--out", str(out)])
     assert card["stages"][0] == first["stages"][0]

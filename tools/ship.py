@@ -85,23 +85,18 @@ def summary(m: dict) -> dict:
 def merged_curve(stages: list[Path], path: Path, before: Shipped = Shipped()) -> list[dict]:
     """The "curve" and "stage_start" records of the stages' train.jsonl, one after the other and after
     the curve of the model shipped before: a run's training seconds go on from the end of the one
-    before, its sittings numbered on, and the training stages numbered through, one per sitting and
-    step (a log of several processes may record a stage's start once per process)."""
-    records, offset = list(before.curve), sum(r["minutes"] * 60 for r in before.stages)
+    before, its sittings and training stages numbered on."""
+    out, offset = list(before.curve), sum(r["minutes"] * 60 for r in before.stages)
+    number = sum("stage_start" in r for r in out)
     for k, run in enumerate(stages, len(before.stages) + 1):
         for line in (run / "train.jsonl").read_text().splitlines():
             r = json.loads(line) if line.strip() else {}
+            if "stage_start" in r:
+                number += 1
+                r["stage_start"] = {**r["stage_start"], "stage": number}
             if "stage_start" in r or "curve" in r:
-                records.append({**r, "train_s": offset + r["train_s"], "sitting": k})
+                out.append({**r, "train_s": offset + r["train_s"], "sitting": k})
         offset += load_checkpoint(run / "ckpt.pt")["train_s"]
-    out, starts = [], []
-    for r in records:
-        if "stage_start" in r:
-            if (r["sitting"], r["step"]) in starts:
-                continue
-            starts.append((r["sitting"], r["step"]))
-            r = {**r, "stage_start": {**r["stage_start"], "stage": len(starts)}}
-        out.append(r)
     path.write_text("".join(json.dumps(r) + "\n" for r in out))
     return out
 
